@@ -1,0 +1,1 @@
+"""ccmbrl.agents: the MPC agent on Stable-Baselines3's ``BaseAlgorithm`` API."""

@@ -1,0 +1,1 @@
+"""ccmbrl.envs: pixel-observation wrappers, fast renderers, state samplers and registration."""
