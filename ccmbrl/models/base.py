@@ -2,13 +2,58 @@
 
 from __future__ import annotations
 
+import json
+import os
+import tempfile
 from collections.abc import Mapping
-from typing import Any
+from pathlib import Path
+from typing import Any, TypeVar
 
 import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
+
+#: Registered world-model classes by name (``"E2C"``, ``"AE"``, …), used by :meth:`WorldModel.load`
+#: and by anything that builds a model from a name (the agent, the CLI, the sweep).
+MODELS: dict[str, type[WorldModel]] = {}
+
+_FORMAT = "ccmbrl.world_model/1"
+_M = TypeVar("_M", bound="type[WorldModel]")
+
+
+def register_model(cls: _M, name: str | None = None) -> _M:
+    """Register a :class:`WorldModel` subclass in :data:`MODELS` (usable as a class decorator).
+
+    :param cls: the model class; it must be rebuildable as ``cls(**model.config())``
+    :param name: registry name (default: the class name)
+    :return: the class, unchanged
+    """
+    if not (isinstance(cls, type) and issubclass(cls, WorldModel)):
+        raise TypeError(
+            f"{cls!r} is not a WorldModel subclass: only world models can be registered"
+        )
+    key = name or cls.__name__
+    if key in MODELS and MODELS[key] is not cls:
+        raise ValueError(f"a different model is already registered as {key!r}: pick another name")
+    MODELS[key] = cls
+    return cls
+
+
+def model_class(name: str) -> type[WorldModel]:
+    """The registered class called ``name``, with a clear error listing the known names.
+
+    :param name: a key of :data:`MODELS`
+    :return: the class
+    """
+    if name not in MODELS:
+        raise ValueError(f"unknown world model {name!r}: choose one of {sorted(MODELS)}")
+    return MODELS[name]
+
+
+def _checkpoint_path(path: str | os.PathLike) -> Path:
+    path = Path(path)
+    return path if path.suffix else path.with_suffix(".pt")
 
 
 def space_action_dim(space: gym.Space) -> int:
@@ -26,7 +71,9 @@ def space_action_dim(space: gym.Space) -> int:
     )
 
 
-def to_model_action(space: gym.Space, action: Any, device: torch.device | str = "cpu") -> torch.Tensor:
+def to_model_action(
+    space: gym.Space, action: Any, device: torch.device | str = "cpu"
+) -> torch.Tensor:
     """Env actions -> model actions: a Box scaled to [-1, 1], a Discrete one-hot.
 
     :param space: the env's action space
@@ -176,7 +223,9 @@ class WorldModel(nn.Module):
             raise TypeError(f"observation dtype {obs.dtype} is not supported: pass uint8 or float")
         obs = obs.to(device=device, dtype=torch.float32)
         if not torch.isfinite(obs).all():
-            raise ValueError("observations contain NaN or inf: check the data or the env's renderer")
+            raise ValueError(
+                "observations contain NaN or inf: check the data or the env's renderer"
+            )
         return obs
 
     @property
@@ -192,3 +241,112 @@ class WorldModel(nn.Module):
             "action_dim": self.action_dim,
             "latent_dim": self.latent_dim,
         }
+
+    # -- construction from an env ---------------------------------------------------------------
+    @classmethod
+    def for_spaces(cls, observation_space: gym.Space, action_space: gym.Space, **kwargs: Any):
+        """Build the model for a pixel observation space and an action space.
+
+        :param observation_space: a ``Box`` of shape ``(frames, H, W)``
+        :param action_space: a ``Box`` or ``Discrete`` action space
+        :param kwargs: further constructor arguments (e.g. ``latent_dim``)
+        :return: the model
+        """
+        shape = getattr(observation_space, "shape", None)
+        if not isinstance(observation_space, gym.spaces.Box) or shape is None or len(shape) != 3:
+            raise ValueError(
+                f"observation space {observation_space!r} is not a (frames, H, W) image Box: "
+                "wrap the env in ccmbrl.envs.PixelObservation or use a ccmbrl/Pixel* env id"
+            )
+        return cls(tuple(shape), space_action_dim(action_space), **kwargs)
+
+    @classmethod
+    def for_env(cls, env: str | gym.Env, **kwargs: Any):
+        """Build the model for an env id (e.g. ``"ccmbrl/PixelPendulum-v1"``) or an env instance.
+
+        The architecture preset follows from the observation size (see the model's docs).
+
+        :param env: a registered Gymnasium id or an env (or vector env) with pixel observations
+        :param kwargs: further constructor arguments
+        :return: the model
+        """
+        if isinstance(env, str):
+            import ccmbrl  # noqa: F401  (registers the ccmbrl/ ids)
+
+            made = gym.make(env)
+            try:
+                return cls.for_spaces(made.observation_space, made.action_space, **kwargs)
+            finally:
+                made.close()
+        obs_space = getattr(env, "single_observation_space", None) or getattr(
+            env, "observation_space", None
+        )
+        act_space = getattr(env, "single_action_space", None) or getattr(env, "action_space", None)
+        if obs_space is None or act_space is None:
+            raise TypeError(
+                f"env={env!r} is neither an env id nor an env with observation/action spaces"
+            )
+        return cls.for_spaces(obs_space, act_space, **kwargs)
+
+    # -- persistence ---------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the model to one file (``.pt`` added when ``path`` has no suffix), atomically.
+
+        The file holds the registered class name, :meth:`config` as a JSON string and the state
+        dict, so :meth:`load` needs no unpickling of arbitrary objects.
+
+        :param path: destination file
+        :return: the path written
+        """
+        name = next((k for k, v in MODELS.items() if v is type(self)), None)
+        if name is None:
+            raise TypeError(
+                f"{type(self).__name__} is not registered: decorate it with "
+                "ccmbrl.models.register_model so it can be loaded again"
+            )
+        path = _checkpoint_path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        payload = {
+            "format": _FORMAT,
+            "class": name,
+            "config": json.dumps(self.config()),
+            "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
+        }
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                torch.save(payload, f)
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: torch.device | str = "cpu") -> WorldModel:
+        """Rebuild a saved model (any registered class) from :meth:`save`'s file.
+
+        :param path: the file (``.pt`` is tried when ``path`` has no suffix and does not exist)
+        :param device: device to put the model on
+        :return: the model, in eval mode
+        """
+        path = Path(path)
+        if not path.exists():
+            path = _checkpoint_path(path)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"no saved world model at {str(path)!r}: pass a path from save()"
+            )
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
+            raise ValueError(f"{str(path)!r} is not a ccmbrl world-model file written by save()")
+        model_cls = model_class(payload["class"])
+        if cls is not WorldModel and not issubclass(model_cls, cls):
+            raise TypeError(
+                f"{str(path)!r} holds a {payload['class']} model, not a {cls.__name__}: "
+                "load it with WorldModel.load"
+            )
+        model = model_cls(**json.loads(payload["config"]))
+        model.load_state_dict(payload["state_dict"])
+        return model.to(device).eval()

@@ -1,0 +1,621 @@
+"""MPCAgent: model-based RL (world model refitted on a replay buffer + MPC) as an SB3 algorithm."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import sys
+import tempfile
+import time
+import weakref
+from collections.abc import Sequence
+from typing import Any, ClassVar, TypeVar
+
+import gymnasium as gym
+import numpy as np
+import torch
+from ccmbrl.agents.policy import MPCPolicy
+from ccmbrl.data import TransitionDataset
+from ccmbrl.envs import base_env_id, reset_to_state
+from gymnasium import spaces
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import safe_mean
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from tensordict import TensorDict
+from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+
+from ccmbrl.losses import ControllabilityLoss
+from ccmbrl.models import MODELS
+from ccmbrl.models.base import WorldModel, space_action_dim
+from ccmbrl.planning import default_horizon, goal_state_for
+from ccmbrl.training import fit
+
+SelfMPCAgent = TypeVar("SelfMPCAgent", bound="MPCAgent")
+
+
+def _resolve_policy(policy: Any) -> tuple[type[BasePolicy], type[WorldModel] | None, Any]:
+    """``policy`` argument -> (policy class, world-model class, world-model instance or None)."""
+    if isinstance(policy, WorldModel):
+        return MPCPolicy, type(policy), policy
+    if isinstance(policy, type) and issubclass(policy, WorldModel):
+        return MPCPolicy, policy, None
+    if isinstance(policy, type) and issubclass(policy, MPCPolicy):
+        return policy, None, None  # SB3's load() path: the world model comes from the saved data
+    if isinstance(policy, str):
+        if policy == "MPCPolicy":
+            return MPCPolicy, None, None
+        by_lower = {name.lower(): cls for name, cls in MODELS.items()}
+        if policy.lower() in by_lower:
+            return MPCPolicy, by_lower[policy.lower()], None
+        raise ValueError(
+            f"policy={policy!r} is not a known world model: use one of {sorted(MODELS)}, "
+            "a WorldModel subclass, or a WorldModel instance"
+        )
+    raise TypeError(
+        f"policy={policy!r} is not supported: pass a world-model name ({sorted(MODELS)}), "
+        "a WorldModel subclass, or a WorldModel instance"
+    )
+
+
+def _probe_env(env: VecEnv) -> tuple[gym.Env, bool]:
+    """A single env like the VecEnv's first one: a fresh copy from its spec when there is one.
+
+    :return: ``(env, is_copy)``; a copy must be closed by the caller
+    """
+    spec = env.get_attr("spec", indices=[0])[0]
+    if spec is not None:
+        # Monitor and other wrappers without recorded arguments cannot be re-made: drop them
+        for candidate in (spec, dataclasses.replace(spec, additional_wrappers=())):
+            try:
+                copy = gym.make(candidate)
+            except (ValueError, TypeError, gym.error.Error):
+                continue
+            if copy.observation_space == env.observation_space:
+                return copy, True
+            copy.close()
+    if isinstance(env, DummyVecEnv):
+        return env.envs[0], False
+    raise ValueError(
+        f"cannot copy an env of {env!r} (no re-makeable spec): pass a DummyVecEnv or an env id"
+    )
+
+
+def _env_dt(env: gym.Env) -> float | None:
+    base = env.unwrapped
+    for name in ("dt", "tau"):
+        if isinstance(getattr(base, name, None), (int, float)):
+            return float(getattr(base, name))
+    return None
+
+
+class MPCAgent(BaseAlgorithm):
+    """Model-based RL on SB3's API: learn a latent world model from pixels and act by MPC.
+
+    Swap ``PPO`` for ``MPCAgent`` and the rest (``learn``, ``predict``, ``save``/``load``,
+    ``evaluate_policy``, callbacks, TensorBoard logs) stays the same. ``learn`` acts randomly for
+    ``learning_starts`` steps, then refits the world model with :func:`ccmbrl.training.fit` on the
+    replay buffer every ``train_freq`` steps and acts by planning towards the goal state's latent.
+
+    :param policy: the world model: a name from ``ccmbrl.models.MODELS`` (``"E2C"``, …), a
+        ``WorldModel`` subclass (built with ``for_env(env, **policy_kwargs)``) or an instance
+    :param env: the pixel env (a Gymnasium env, its id, or a VecEnv); ``None`` only for loading
+    :param beta: controllability weight: shorthand for ``plugins=[ControllabilityLoss(beta)]``
+    :param plugins: loss plugins handed to ``fit`` (``beta > 0`` appends a ControllabilityLoss)
+    :param planner: planner name: ``"random"``, ``"cem"``, ``"mppi"`` or ``"ilqr"``
+    :param horizon: planning horizon in steps; ``None``: ``ccmbrl.planning.default_horizon`` for
+        the env's base id and time step (long enough to swing the pendulum up)
+    :param planner_kwargs: extra planner arguments (e.g. ``dict(num_samples=500, iterations=5)``)
+    :param cost_Q: latent state weight of the quadratic cost (scalar or matrix)
+    :param cost_R: action weight of the quadratic cost (scalar or matrix)
+    :param goal_state: true state to steer to; ``None``: ``ccmbrl.planning.goal_state_for`` the
+        base env (pendulum upright at rest, cart-pole centred upright)
+    :param learning_rate: world-model learning rate (a float or a schedule of progress remaining)
+    :param learning_starts: random-action steps before the first fit and MPC
+    :param train_freq: env steps between refits of the world model
+    :param n_epochs: epochs over the replay buffer per refit
+    :param batch_size: minibatch size of ``fit``
+    :param buffer_size: replay buffer capacity in transitions (memory-mapped on disk)
+    :param dataset: a ``TransitionDataset`` of offline data that seeds the replay buffer
+    :param policy_kwargs: keyword arguments of the world model's constructor (e.g. ``latent_dim``)
+    :param stats_window_size: episodes averaged in ``rollout/ep_rew_mean`` and ``ep_len_mean``
+    :param tensorboard_log: log root; runs go to ``<tensorboard_log>/MPC_<N>`` (``None``: none)
+    :param verbose: 0 silent, 1 the logger's table on stdout, 2 also fit's progress bars
+    :param seed: seed of every random source (numpy, torch, env, planner, fit)
+    :param device: torch device (``"auto"``: CUDA when available)
+    :param _init_setup_model: build the model now (``load`` passes ``False``)
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MPCPolicy": MPCPolicy}
+    policy: MPCPolicy
+
+    def __init__(
+        self,
+        policy: str | type[WorldModel] | WorldModel = "E2C",
+        env: GymEnv | str | None = None,
+        *,
+        beta: float = 0.0,
+        plugins: Sequence[Any] | None = None,
+        planner: str = "cem",
+        horizon: int | None = None,
+        planner_kwargs: dict[str, Any] | None = None,
+        cost_Q: float | np.ndarray = 1.0,
+        cost_R: float | np.ndarray = 0.01,
+        goal_state: np.ndarray | None = None,
+        learning_rate: float | Schedule = 3e-4,
+        learning_starts: int = 1000,
+        train_freq: int = 1000,
+        n_epochs: int = 10,
+        batch_size: int = 128,
+        buffer_size: int = 100_000,
+        dataset: TransitionDataset | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: torch.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        policy_class, model_class, model_instance = _resolve_policy(policy)
+        super().__init__(
+            policy=policy_class,
+            env=env,
+            learning_rate=learning_rate,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            support_multi_env=True,
+            seed=seed,
+        )
+        if not (isinstance(beta, (int, float)) and np.isfinite(beta) and beta >= 0):
+            raise ValueError(f"beta={beta!r} must be a finite number >= 0 (0 disables the term)")
+        for name, value, low in (
+            ("learning_starts", learning_starts, 0),
+            ("train_freq", train_freq, 1),
+            ("n_epochs", n_epochs, 1),
+            ("batch_size", batch_size, 1),
+            ("buffer_size", buffer_size, 1),
+        ):
+            if not isinstance(value, (int, np.integer)) or value < low:
+                raise ValueError(f"{name}={value!r} must be an integer >= {low}")
+        if horizon is not None and (not isinstance(horizon, (int, np.integer)) or horizon < 1):
+            raise ValueError(f"horizon={horizon!r} must be a positive integer or None (default)")
+        self.world_model_class = model_class or MODELS["E2C"]
+        self._world_model_init = model_instance
+        self.world_model_config: dict[str, Any] | None = None
+        self.beta = float(beta)
+        self.plugins = list(plugins or [])
+        has_controllability = any(isinstance(p, ControllabilityLoss) for p in self.plugins)
+        if has_controllability and self.beta > 0:
+            raise ValueError(
+                f"beta={beta} and a ControllabilityLoss in plugins both set the regulariser: "
+                "pass one of them"
+            )
+        if not has_controllability:
+            # beta = 0 still logs controllability/* (measured without gradients)
+            self.plugins.append(ControllabilityLoss(beta=self.beta))
+        self.planner = planner
+        self.horizon = horizon
+        self.planner_kwargs = dict(planner_kwargs or {})
+        self.cost_Q = cost_Q
+        self.cost_R = cost_R
+        self.goal_state = None if goal_state is None else np.asarray(goal_state, dtype=np.float64)
+        self.goal_obs: np.ndarray | None = None
+        self.base_env_id: str | None = None
+        self.learning_starts = int(learning_starts)
+        self.train_freq = int(train_freq)
+        self.n_epochs = int(n_epochs)
+        self.batch_size = int(batch_size)
+        self.buffer_size = int(buffer_size)
+        self._seed_dataset = dataset
+        self._last_fit_timestep: int | None = None
+        self.replay_buffer: TensorDictReplayBuffer | None = None
+
+        if self.env is not None:
+            self._check_spaces()
+        if _init_setup_model:
+            self._setup_model()
+
+    # -- setup ---------------------------------------------------------------------------------
+    def _check_spaces(self) -> None:
+        if not isinstance(self.action_space, (spaces.Box, spaces.Discrete)):
+            raise TypeError(
+                f"action space {self.action_space!r} is not supported by MPCAgent: planners handle "
+                "gymnasium.spaces.Box and Discrete actions"
+            )
+        if not isinstance(self.observation_space, spaces.Box):
+            raise TypeError(
+                f"observation space {self.observation_space!r} is not supported: MPCAgent needs "
+                "the Box image observations of a pixel env (e.g. 'ccmbrl/PixelPendulum-v1')"
+            )
+
+    def _env_facts(self) -> None:
+        """Base id, default horizon and the goal observation, read from a copy of the env."""
+        probe, is_copy = _probe_env(self.env)
+        try:
+            self.base_env_id = base_env_id(probe)
+            try:
+                default_goal = goal_state_for(self.base_env_id)
+            except ValueError:
+                default_goal = None  # planning knows the pendulum and the cart-pole only
+            if self.horizon is None:
+                known = default_goal is not None
+                self.horizon = int(default_horizon(self.base_env_id, _env_dt(probe))) if known else 10
+            if self.goal_state is None:
+                if default_goal is None:
+                    raise ValueError(
+                        f"no default goal state for {self.base_env_id!r}: pass goal_state=<the "
+                        "true state to steer to> (shaped like info['state'])"
+                    )
+                self.goal_state = np.asarray(default_goal, dtype=np.float64)
+            obs, _ = reset_to_state(probe, self.goal_state, seed=self.seed)
+            self.goal_obs = np.asarray(obs, dtype=self.observation_space.dtype).copy()
+        finally:
+            if is_copy:
+                probe.close()
+            else:
+                self._last_obs = None  # the training env itself was moved: reset before learning
+
+    def _build_world_model(self) -> WorldModel:
+        if self._world_model_init is not None:
+            model = self._world_model_init
+            self._world_model_init = None
+        elif self.world_model_config is not None:
+            model = self.world_model_class(**self.world_model_config)
+        elif hasattr(self.world_model_class, "for_spaces"):
+            model = self.world_model_class.for_spaces(
+                self.observation_space, self.action_space, **self.policy_kwargs
+            )
+        else:
+            model = self.world_model_class(
+                obs_shape=self.observation_space.shape,
+                action_dim=space_action_dim(self.action_space),
+                **self.policy_kwargs,
+            )
+        self.world_model_config = model.config()
+        return model
+
+    def _setup_model(self) -> None:
+        """Build the world model, the policy (planner + cost) and the replay buffer."""
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        if self.goal_obs is None:
+            if self.env is None:
+                raise ValueError(
+                    "MPCAgent needs an env to build its goal observation: pass env=..."
+                )
+            self._env_facts()
+        model = self._build_world_model()
+        self.policy = self.policy_class(
+            self.observation_space,
+            self.action_space,
+            self.lr_schedule,
+            world_model=model,
+            planner=self.planner,
+            horizon=self.horizon if self.horizon is not None else 10,
+            planner_kwargs=self.planner_kwargs,
+            cost_Q=self.cost_Q,
+            cost_R=self.cost_R,
+            goal_obs=self.goal_obs,
+            seed=self.seed,
+        )
+        self.policy = self.policy.to(self.device)
+        self._check_planner()
+        self._setup_buffer()
+
+    def _check_planner(self) -> None:
+        """Plan once from the goal latent so an unsupported action space fails here, clearly."""
+        z = self.policy.goal_latent.unsqueeze(0)
+        try:
+            self.policy.planner.plan(
+                self.policy.world_model, z, self.policy.cost, self.action_space
+            )
+        except (TypeError, ValueError, NotImplementedError) as err:
+            raise TypeError(
+                f"planner {self.planner!r} cannot plan for the action space {self.action_space}: "
+                f"{err}. Choose another planner (e.g. 'cem') or env"
+            ) from err
+        self.policy.reseed()
+
+    def _setup_buffer(self) -> None:
+        self._buffer_dir = tempfile.mkdtemp(prefix="ccmbrl_mpc_buffer_")
+        # Remove the memmap files with the agent (or at interpreter exit).
+        self._buffer_cleanup = weakref.finalize(self, shutil.rmtree, self._buffer_dir, True)
+        storage = LazyMemmapStorage(self.buffer_size, scratch_dir=self._buffer_dir)
+        self.replay_buffer = TensorDictReplayBuffer(storage=storage, batch_size=self.batch_size)
+        if self._seed_dataset is not None:
+            self._add_dataset(self._seed_dataset)
+            self._seed_dataset = None
+
+    def _add_dataset(self, dataset: TransitionDataset) -> None:
+        if tuple(dataset.obs.shape[1:]) != tuple(self.observation_space.shape):
+            raise ValueError(
+                f"dataset observations of shape {tuple(dataset.obs.shape[1:])} do not match the "
+                f"env's {self.observation_space.shape}: collect the dataset on this env"
+            )
+        if dataset.action_space != self.action_space:
+            raise ValueError(
+                f"dataset action space {dataset.action_space} does not match the env's "
+                f"{self.action_space}: collect the dataset on this env"
+            )
+        n = len(dataset)
+        reward = dataset.reward if dataset.reward is not None else torch.zeros(n)
+        terminated = (
+            dataset.terminated if dataset.terminated is not None else torch.zeros(n, dtype=bool)
+        )
+        for i in range(0, n, 4096):  # chunks keep the peak memory small for big datasets
+            j = min(n, i + 4096)
+            self.replay_buffer.extend(
+                self._transitions(
+                    dataset.obs[i:j],
+                    dataset.action[i:j],
+                    dataset.next_obs[i:j],
+                    reward[i:j],
+                    terminated[i:j],
+                )
+            )
+
+    def _transitions(
+        self, obs: Any, action: Any, next_obs: Any, reward: Any, terminated: Any
+    ) -> TensorDict:
+        """A batch of transitions in the buffer's layout (raw env actions, as in datasets)."""
+        if isinstance(self.action_space, spaces.Discrete):
+            action = torch.as_tensor(np.asarray(action), dtype=torch.int64).reshape(-1)
+        else:
+            action = torch.as_tensor(np.asarray(action), dtype=torch.float32)
+            action = action.reshape(-1, *self.action_space.shape)
+        n = action.shape[0]
+        return TensorDict(
+            obs=torch.as_tensor(np.asarray(obs), dtype=torch.uint8).reshape(
+                n, *self.observation_space.shape
+            ),
+            action=action,
+            next_obs=torch.as_tensor(np.asarray(next_obs), dtype=torch.uint8).reshape(
+                n, *self.observation_space.shape
+            ),
+            reward=torch.as_tensor(np.asarray(reward), dtype=torch.float32).reshape(n),
+            terminated=torch.as_tensor(np.asarray(terminated), dtype=torch.bool).reshape(n),
+            batch_size=[n],
+        )
+
+    def buffer_dataset(self) -> TransitionDataset:
+        """The replay buffer's content as a ``TransitionDataset`` (memory-mapped views, no copy).
+
+        :return: a dataset of every transition stored so far
+        """
+        n = len(self.replay_buffer)
+        if n == 0:
+            raise ValueError("the replay buffer is empty: step the env (learn) or pass dataset=...")
+        td = self.replay_buffer.storage._storage[:n]  # views into the memmap files
+        return TransitionDataset.from_tensors(
+            obs=td["obs"],
+            action=td["action"],
+            next_obs=td["next_obs"],
+            reward=td["reward"],
+            terminated=td["terminated"],
+            observation_space=self.observation_space,
+            action_space=self.action_space,
+            env_id=self.base_env_id,
+            meta={"source": "MPCAgent.replay_buffer"},
+        )
+
+    # -- properties ----------------------------------------------------------------------------
+    @property
+    def world_model(self) -> WorldModel:
+        """The policy's world model (saved in ``policy.pth``)."""
+        return self.policy.world_model
+
+    def _excluded_save_params(self) -> list[str]:
+        return [
+            *super()._excluded_save_params(),
+            "_world_model_init",
+            "_seed_dataset",
+            "_buffer_dir",
+            "_buffer_cleanup",
+        ]
+
+    # -- training ------------------------------------------------------------------------------
+    def train(self) -> None:
+        """Refit the world model on the whole replay buffer with ``fit`` (``n_epochs`` epochs)."""
+        dataset = self.buffer_dataset()
+        lr = float(self.lr_schedule(self._current_progress_remaining))
+        self.policy.set_training_mode(True)
+        fit(
+            self.policy.world_model,
+            dataset,
+            plugins=self.plugins,
+            epochs=self.n_epochs,
+            batch_size=self.batch_size,
+            lr=lr,
+            seed=None if self.seed is None else self.seed + self._n_updates,
+            device=str(self.device),
+            progress_bar=self.verbose >= 2,
+            logger=self.logger,
+        )
+        self.policy.set_training_mode(False)
+        self._n_updates += 1
+        self._last_fit_timestep = self.num_timesteps
+        self.logger.record("train/learning_rate", lr)
+        self.logger.record("train/n_updates", self._n_updates)
+        self.logger.record("train/buffer_size", len(dataset))
+
+    def _should_fit(self) -> bool:
+        if self.num_timesteps < self.learning_starts or len(self.replay_buffer) == 0:
+            return False
+        last = self._last_fit_timestep
+        return last is None or self.num_timesteps - last >= self.train_freq
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, Any]:
+        if self.env is None:
+            raise ValueError("MPCAgent has no env to learn from: pass env=... or call set_env(env)")
+        if reset_num_timesteps:
+            self._last_fit_timestep = None
+        return super()._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+
+    def learn(
+        self: SelfMPCAgent,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "MPC",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfMPCAgent:
+        """Collect experience and refit the world model, following SB3's ``learn`` protocol.
+
+        :param total_timesteps: env steps to take (summed over the VecEnv's envs)
+        :param callback: SB3 callback(s) (``EvalCallback``, ``CheckpointCallback``, …)
+        :param log_interval: dump the logs every ``log_interval`` episodes
+        :param tb_log_name: run folder name prefix: ``<tensorboard_log>/<tb_log_name>_<N>``
+        :param reset_num_timesteps: start the step count (and a new run folder) from zero
+        :param progress_bar: show a tqdm/rich progress bar
+        :return: the trained agent
+        """
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        callback.on_training_start(locals(), globals())
+        env = self.env
+        assert env is not None and self._last_obs is not None
+        rollout_open = False
+        while self.num_timesteps < total_timesteps:
+            if self._should_fit():
+                if rollout_open:
+                    callback.on_rollout_end()
+                    rollout_open = False
+                self.train()
+            if not rollout_open:
+                callback.on_rollout_start()
+                rollout_open = True
+
+            if self.num_timesteps < self.learning_starts:
+                actions = np.array([self.action_space.sample() for _ in range(env.num_envs)])
+            else:
+                actions, _ = self.predict(
+                    self._last_obs, episode_start=self._last_episode_starts, deterministic=False
+                )
+            new_obs, rewards, dones, infos = env.step(actions)
+            self.num_timesteps += env.num_envs
+
+            callback.update_locals(locals())
+            if not callback.on_step():
+                break
+            self._update_info_buffer(infos, dones)
+            self._store_transitions(actions, new_obs, rewards, dones, infos)
+            self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
+            for done in dones:
+                if done:
+                    self._episode_num += 1
+                    if log_interval is not None and self._episode_num % log_interval == 0:
+                        self.dump_logs()
+        if rollout_open:
+            callback.on_rollout_end()
+        callback.on_training_end()
+        return self
+
+    def _store_transitions(
+        self,
+        actions: np.ndarray,
+        new_obs: np.ndarray,
+        rewards: np.ndarray,
+        dones: np.ndarray,
+        infos: list,
+    ) -> None:
+        # VecEnvs reset automatically: the true next observation of a finished episode is in info.
+        next_obs = np.array(new_obs, copy=True)
+        terminated = np.zeros(len(dones), dtype=bool)
+        for i, done in enumerate(dones):
+            if done:
+                if infos[i].get("terminal_observation") is not None:
+                    next_obs[i] = infos[i]["terminal_observation"]
+                terminated[i] = not infos[i].get("TimeLimit.truncated", False)
+        self.replay_buffer.extend(
+            self._transitions(self._last_obs, actions, next_obs, rewards, terminated)
+        )
+        self._last_obs = new_obs
+        self._last_episode_starts = dones
+
+    def dump_logs(self) -> None:
+        """Write the logger's records at ``num_timesteps`` (SB3's off-policy keys)."""
+        time_elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
+        fps = int((self.num_timesteps - self._num_timesteps_at_start) / time_elapsed)
+        self.logger.record("time/episodes", self._episode_num, exclude="tensorboard")
+        if self.ep_info_buffer:
+            self.logger.record(
+                "rollout/ep_rew_mean", safe_mean([ep["r"] for ep in self.ep_info_buffer])
+            )
+            self.logger.record(
+                "rollout/ep_len_mean", safe_mean([ep["l"] for ep in self.ep_info_buffer])
+            )
+        self.logger.record("time/fps", fps)
+        self.logger.record("time/time_elapsed", int(time_elapsed), exclude="tensorboard")
+        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        self.logger.dump(step=self.num_timesteps)
+
+    # -- env handling --------------------------------------------------------------------------
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        """Set a new env with the same spaces (SB3's ``set_env``, with an explanatory error).
+
+        :param env: the new env
+        :param force_reset: reset it before the next ``learn``
+        """
+        try:
+            super().set_env(env, force_reset=force_reset)
+        except (ValueError, AssertionError) as err:
+            raise ValueError(
+                f"{err}. This MPCAgent was built for observation space {self.observation_space} "
+                f"and action space {self.action_space}: pass an env with exactly these spaces"
+            ) from err
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfMPCAgent],
+        path: Any,
+        env: GymEnv | None = None,
+        device: torch.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfMPCAgent:
+        """Load an agent saved with :meth:`save` (SB3's zip); the replay buffer is not saved.
+
+        :param path: path (or file-like) of the zip
+        :param env: env to run on; must have the saved observation and action spaces
+        :param device: torch device
+        :param custom_objects: objects replacing saved ones (SB3's semantics)
+        :param print_system_info: print the saving and current system info
+        :param force_reset: reset the env before the next ``learn``
+        :param kwargs: attributes to override after loading
+        :return: the loaded agent
+        """
+        try:
+            return super().load(
+                path,
+                env=env,
+                device=device,
+                custom_objects=custom_objects,
+                print_system_info=print_system_info,
+                force_reset=force_reset,
+                **kwargs,
+            )
+        except ValueError as err:
+            if "spaces do not match" not in str(err):
+                raise
+            raise ValueError(
+                f"cannot load {path!r} onto this env: {err}. Pass an env with the spaces the agent "
+                "was trained on (same pixel env id, size and frames), or env=None to predict only"
+            ) from err

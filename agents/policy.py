@@ -1,0 +1,253 @@
+"""MPCPolicy: an SB3 ``BasePolicy`` that acts by planning in a world model's latent space."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+
+from ccmbrl.models.base import WorldModel, space_action_dim
+from ccmbrl.planning import QuadraticCost, make_planner
+
+
+class MPCPolicy(BasePolicy):
+    """Receding-horizon control with a learned world model, behind SB3's ``BasePolicy`` API.
+
+    The world model is the attribute ``world_model`` (a submodule), so SB3's format saves its
+    weights in ``policy.pth``; the goal observation is the buffer ``goal_obs`` and is saved with
+    them. :meth:`_predict` encodes the (uint8, channel-first, not rescaled) observation to the
+    encoder mean, plans a sequence of actions against :attr:`cost` and returns the first action.
+
+    :param observation_space: the env's observation space
+    :param action_space: the env's action space (Box or Discrete, as the planner allows)
+    :param lr_schedule: unused (the world model is fitted by ``ccmbrl.training.fit``); accepted so
+        the policy can be built the way SB3 builds policies
+    :param world_model: the latent dynamics model to plan with
+    :param planner: planner name for ``ccmbrl.planning.make_planner`` (``"random"``, ``"cem"``,
+        ``"mppi"``, ``"ilqr"``)
+    :param horizon: planning horizon in steps
+    :param planner_kwargs: extra keyword arguments for the planner (e.g. ``num_samples``)
+    :param cost_Q: latent state weight of the quadratic cost (scalar or ``(n, n)`` matrix)
+    :param cost_R: action weight of the quadratic cost (scalar or ``(m, m)`` matrix)
+    :param goal_obs: observation of the goal state, ``observation_space.shape`` uint8; its encoder
+        mean is the goal latent ``z_g``. ``None``: zeros (a placeholder that loading overwrites)
+    :param seed: seed of the planner's random generator; ``predict(..., deterministic=True)`` at an
+        episode start reseeds from it (``None`` reseeds from 0)
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule | None = None,
+        *,
+        world_model: WorldModel,
+        planner: str = "cem",
+        horizon: int = 10,
+        planner_kwargs: dict[str, Any] | None = None,
+        cost_Q: float | np.ndarray = 1.0,
+        cost_R: float | np.ndarray = 0.01,
+        goal_obs: np.ndarray | None = None,
+        seed: int | None = None,
+    ) -> None:
+        super().__init__(observation_space, action_space, normalize_images=False)
+        if not isinstance(world_model, WorldModel):
+            raise TypeError(
+                f"world_model={world_model!r} is not a ccmbrl WorldModel: pass e.g. "
+                "E2C.for_env(env)"
+            )
+        if not isinstance(observation_space, spaces.Box):
+            raise TypeError(
+                f"observation space {observation_space!r} is not supported: MPCPolicy needs a Box "
+                "observation space (e.g. a ccmbrl pixel env)"
+            )
+        if tuple(world_model.obs_shape) != tuple(observation_space.shape):
+            raise ValueError(
+                f"world model obs_shape {tuple(world_model.obs_shape)} does not match the env's "
+                f"observation shape {observation_space.shape}: build the model for this env "
+                "(e.g. E2C.for_env(env))"
+            )
+        if world_model.action_dim != space_action_dim(action_space):
+            raise ValueError(
+                f"world model action_dim={world_model.action_dim} does not match the env's action "
+                f"space {action_space} (model size {space_action_dim(action_space)}): build the "
+                "model for this env"
+            )
+        if not isinstance(horizon, (int, np.integer)) or int(horizon) < 1:
+            raise ValueError(f"horizon={horizon!r} must be a positive integer number of steps")
+        self.world_model = world_model
+        self.planner_name = str(planner)
+        self.horizon = int(horizon)
+        self.planner_kwargs = dict(planner_kwargs or {})
+        self.cost_Q = cost_Q
+        self.cost_R = cost_R
+        self.seed = seed
+        if goal_obs is None:
+            goal = torch.zeros(observation_space.shape, dtype=torch.uint8)
+        else:
+            goal = torch.as_tensor(np.asarray(goal_obs, dtype=observation_space.dtype)).clone()
+            if tuple(goal.shape) != tuple(observation_space.shape):
+                raise ValueError(
+                    f"goal_obs of shape {tuple(goal.shape)} is not an observation of shape "
+                    f"{observation_space.shape}: render the goal state with the env's renderer"
+                )
+        self.register_buffer("goal_obs", goal)
+        self.planner = self._make_planner()
+        self._cost: QuadraticCost | None = None
+        self._cost_key: tuple | None = None
+
+    # -- planner and cost ----------------------------------------------------------------------
+    def _make_planner(self) -> Any:
+        seed = 0 if self.seed is None else int(self.seed)
+        return make_planner(
+            self.planner_name, horizon=self.horizon, seed=seed, **self.planner_kwargs
+        )
+
+    def reseed(self) -> None:
+        """Forget every warm start and restart the planner's generator from its seed."""
+        self.planner.reset()
+
+    def _params_key(self) -> tuple:
+        # In-place updates (optimiser steps, load_state_dict) bump each tensor's version counter,
+        # so this key changes whenever the model's weights or the goal observation change.
+        tensors = [*self.world_model.parameters(), *self.world_model.buffers(), self.goal_obs]
+        return (str(self.goal_obs.device), *(t._version for t in tensors), *map(id, tensors))
+
+    @property
+    def goal_latent(self) -> torch.Tensor:
+        """Encoder mean ``z_g`` of :attr:`goal_obs` under the current weights, shape ``(n,)``."""
+        return self._goal_latent()
+
+    def _goal_latent(self) -> torch.Tensor:
+        with torch.no_grad():
+            return self.world_model.encode(self.goal_obs.unsqueeze(0)).mean[0].detach()
+
+    @property
+    def cost(self) -> QuadraticCost:
+        """The latent quadratic cost around the goal latent, rebuilt whenever the weights change."""
+        key = self._params_key()
+        if self._cost is None or key != self._cost_key:
+            self._cost = QuadraticCost(self._goal_latent(), Q=self.cost_Q, R=self.cost_R)
+            self._cost_key = key
+        return self._cost
+
+    def set_goal_obs(self, goal_obs: np.ndarray) -> None:
+        """Replace the goal observation (the cost follows on the next call).
+
+        :param goal_obs: uint8 observation of the goal state, ``observation_space.shape``
+        """
+        goal = torch.as_tensor(np.asarray(goal_obs, dtype=self.observation_space.dtype))
+        if tuple(goal.shape) != tuple(self.observation_space.shape):
+            raise ValueError(
+                f"goal_obs of shape {tuple(goal.shape)} is not an observation of shape "
+                f"{self.observation_space.shape}"
+            )
+        self.goal_obs.copy_(goal.to(self.goal_obs.device))
+
+    # -- acting --------------------------------------------------------------------------------
+    def check_observation(self, observation: Any) -> None:
+        """Raise a clear error for observations of the wrong type, dtype, shape, or with NaN.
+
+        :param observation: a single observation ``observation_space.shape`` or a batch
+            ``(n_envs, *observation_space.shape)``
+        """
+        if isinstance(observation, (dict, tuple)):
+            return  # SB3's BasePolicy.predict explains the Gym/VecEnv tuple mix-up
+        arr = observation.detach().cpu().numpy() if torch.is_tensor(observation) else observation
+        arr = np.asarray(arr)
+        space = self.observation_space
+        if np.issubdtype(arr.dtype, np.floating) and not np.isfinite(arr).all():
+            raise ValueError(
+                "observation contains NaN or inf values: pass the env's observation unchanged "
+                f"({space.dtype}, shape {space.shape})"
+            )
+        if arr.dtype != space.dtype:
+            raise TypeError(
+                f"observation dtype {arr.dtype} does not match the observation space's "
+                f"{space.dtype}: pass the env's raw observation (not divided by 255), "
+                f"e.g. obs.astype(np.{space.dtype})"
+            )
+        if arr.shape != space.shape and arr.shape[1:] != space.shape:
+            raise ValueError(
+                f"observation shape {arr.shape} is neither the observation space's {space.shape} "
+                f"nor a batch (n_envs, {', '.join(map(str, space.shape))}): pass the env's "
+                "observation"
+            )
+
+    def reset_episodes(self, episode_start: Any, deterministic: bool) -> None:
+        """Forget the warm start of envs that start an episode; reseed when all of them do.
+
+        After a full reset the action is a function of the parameters, the observation and the
+        seed only (the planner's generator restarts from its seed).
+
+        :param episode_start: bool per env (or a single bool), ``None`` for no reset
+        :param deterministic: unused (every full reset reseeds)
+        """
+        if episode_start is None:
+            return
+        starts = np.asarray(episode_start, dtype=bool).reshape(-1)
+        if starts.size == 0 or not starts.any():
+            return
+        if starts.all():
+            self.reseed()
+        else:
+            self.planner.reset(mask=starts)
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """SB3's ``predict`` with input validation and warm-start resets at episode starts.
+
+        :param observation: one observation or a VecEnv batch
+        :param state: unused (no recurrent state), returned as is
+        :param episode_start: bool per env: ``True`` resets that env's warm start
+        :param deterministic: with ``episode_start`` all ``True``, reseed the planner first
+        :return: ``(actions, state)``
+        """
+        self.check_observation(observation)
+        self.reset_episodes(episode_start, deterministic)
+        return super().predict(observation, state, episode_start, deterministic)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> torch.Tensor:
+        """Encode observations ``(B, F, H, W)`` (uint8, not rescaled) and plan the first actions.
+
+        :param observation: batch of observations as a tensor
+        :param deterministic: unused here (see :meth:`predict`); sampling planners draw from
+            their own seeded generator
+        :return: env actions ``(B, *action_shape)``
+        """
+        with torch.no_grad():
+            z = self.world_model.encode(observation).mean
+        actions = self.planner.plan(self.world_model, z, self.cost, self.action_space)
+        return torch.as_tensor(np.asarray(actions))
+
+    def forward(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+        """Same as :meth:`_predict` (SB3 policies are callable).
+
+        :param obs: batch of observations
+        :param deterministic: see :meth:`_predict`
+        :return: env actions
+        """
+        return self._predict(obs, deterministic=deterministic)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.pop("normalize_images", None)
+        data.update(
+            planner=self.planner_name,
+            horizon=self.horizon,
+            planner_kwargs=self.planner_kwargs,
+            cost_Q=self.cost_Q,
+            cost_R=self.cost_R,
+            seed=self.seed,
+            world_model=self.world_model,
+        )
+        return data

@@ -1,0 +1,354 @@
+"""Compare MPCAgent with Stable-Baselines3's model-free agents on one pixel env and one budget.
+
+Every agent trains for the same number of env steps into one ``tensorboard_log`` root (run folders
+``MPC_<N>``, ``PPO_<N>``, ``SAC_<N>`` / ``DQN_<N>``, and ``SAC-state_<N>`` / ``DQN-state_<N>``
+for the reference agent on the true state), so ``tensorboard --logdir runs`` overlays their
+``rollout/ep_rew_mean`` curves. Each is then evaluated with SB3's ``evaluate_policy`` on the same
+start states.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3 import DQN, PPO, SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.preprocessing import is_image_space
+
+import ccmbrl  # noqa: F401  (registers the ccmbrl/ env ids)
+from ccmbrl.agents import MPCAgent
+from ccmbrl.envs import base_env_id
+
+__all__ = ["ALGOS", "ComparisonResult", "compare", "default_algos", "plot_runs"]
+
+#: Every name ``compare`` accepts. ``*-state`` agents see the base env's true state (MlpPolicy).
+ALGOS = ("MPC", "PPO", "SAC", "DQN", "PPO-state", "SAC-state", "DQN-state")
+_SB3 = {"PPO": PPO, "SAC": SAC, "DQN": DQN}
+
+
+def default_algos(env_id: str) -> tuple[str, ...]:
+    """The default line-up for an env: MPC, PPO, SAC (DQN for Discrete actions) and a state agent.
+
+    :param env_id: a pixel env id, e.g. ``"ccmbrl/PixelPendulum-v1"``
+    :return: algorithm names
+    """
+    env = gym.make(env_id)
+    try:
+        discrete = isinstance(env.action_space, gym.spaces.Discrete)
+    finally:
+        env.close()
+    return ("MPC", "PPO", "DQN", "DQN-state") if discrete else ("MPC", "PPO", "SAC", "SAC-state")
+
+
+@dataclass
+class ComparisonResult:
+    """Evaluation returns of every agent of one comparison.
+
+    :param env_id: the pixel env
+    :param total_timesteps: env steps each agent trained for
+    :param rows: one dict per agent: ``algo``, ``observations`` (``"pixels"``/``"state"``),
+        ``mean_return``, ``std_return``, ``n_eval_episodes``, ``train_seconds``, ``run_dir``
+    :param tensorboard_log: the shared log root (``None``: none written)
+    """
+
+    env_id: str
+    total_timesteps: int
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    tensorboard_log: str | None = None
+
+    def to_markdown(self) -> str:
+        """The table as markdown (mean ± std of the evaluation return over episodes)."""
+        lines = [
+            f"{self.env_id}, {self.total_timesteps} env steps per agent",
+            "",
+            "| agent | observations | eval return (mean ± std) | episodes | train time (s) |",
+            "|---|---|---|---|---|",
+        ]
+        for r in self.rows:
+            ret = f"{r['mean_return']:.1f} ± {r['std_return']:.1f}"
+            lines.append(
+                f"| {r['algo']} | {r['observations']} | {ret} | {r['n_eval_episodes']} "
+                f"| {r['train_seconds']:.0f} |"
+            )
+        return "\n".join(lines)
+
+    def __str__(self) -> str:
+        return self.to_markdown()
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the result as JSON, atomically (temporary file, then rename).
+
+        :param path: output file
+        """
+        path = os.fspath(path)
+        folder = os.path.dirname(os.path.abspath(path))
+        os.makedirs(folder, exist_ok=True)
+        payload = {
+            "env_id": self.env_id,
+            "total_timesteps": self.total_timesteps,
+            "tensorboard_log": self.tensorboard_log,
+            "rows": self.rows,
+        }
+        fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
+            json.dump(payload, f, indent=2)
+        os.replace(tmp, path)
+
+
+def _ppo_n_steps(total_timesteps: int) -> int:
+    # PPO collects whole rollouts: keep n_steps small enough for >= 4 updates within the budget,
+    # a multiple of its batch size 64, and at most SB3's default 2048.
+    return int(min(2048, max(64, (total_timesteps // 4) // 64 * 64)))
+
+
+def _sb3_defaults(name: str, total_timesteps: int) -> dict[str, Any]:
+    if name == "PPO":
+        return {"n_steps": _ppo_n_steps(total_timesteps)}
+    # an image replay buffer of SB3's default 1e6 transitions would need many GB of RAM
+    return {"buffer_size": int(min(100_000, max(1_000, total_timesteps)))}
+
+
+def _mpc_defaults(total_timesteps: int) -> dict[str, Any]:
+    learning_starts = int(min(1_000, total_timesteps // 2))
+    return {
+        "learning_starts": learning_starts,
+        "train_freq": int(max(1, min(1_000, (total_timesteps - learning_starts) // 2 or 1))),
+    }
+
+
+def _make_agent(
+    algo: str,
+    env_id: str,
+    state_env_id: str,
+    total_timesteps: int,
+    seed: int,
+    tensorboard_log: str | None,
+    verbose: int,
+    device: str,
+    mpc_kwargs: dict[str, Any],
+    sb3_kwargs: dict[str, dict[str, Any]],
+) -> tuple[BaseAlgorithm, Any]:
+    """Build one agent with its training env; returns ``(agent, vec_env)``."""
+    if algo == "MPC":
+        env = make_vec_env(env_id, n_envs=1, seed=seed)
+        kwargs = {**_mpc_defaults(total_timesteps), **mpc_kwargs}
+        return MPCAgent(
+            "E2C",
+            env,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            **kwargs,
+        ), env
+    name, _, suffix = algo.partition("-")
+    on_state = suffix == "state"
+    env = make_vec_env(state_env_id if on_state else env_id, n_envs=1, seed=seed)
+    if on_state:
+        policy, policy_kwargs = "MlpPolicy", None
+    else:
+        if not is_image_space(env.observation_space):
+            raise ValueError(
+                f"{env_id} observations {env.observation_space} are not an SB3 image space "
+                "(uint8 in [0, 255], (C, H, W)): CnnPolicy needs one"
+            )
+        h, w = env.observation_space.shape[1:]
+        if min(h, w) < 36:
+            raise ValueError(
+                f"{env_id} images are {h}x{w}: SB3's NatureCNN needs at least 36x36, register the "
+                "pixel env with a larger size"
+            )
+        policy, policy_kwargs = "CnnPolicy", {"normalize_images": True}
+    kwargs = {**_sb3_defaults(name, total_timesteps), **sb3_kwargs.get(algo, {})}
+    if policy_kwargs is not None:
+        kwargs["policy_kwargs"] = {**policy_kwargs, **kwargs.get("policy_kwargs", {})}
+    agent = _SB3[name](
+        policy,
+        env,
+        tensorboard_log=tensorboard_log,
+        verbose=verbose,
+        seed=seed,
+        device=device,
+        **kwargs,
+    )
+    return agent, env
+
+
+def compare(
+    env_id: str = "ccmbrl/PixelPendulum-v1",
+    total_timesteps: int = 20_000,
+    *,
+    algos: Sequence[str] | None = None,
+    tensorboard_log: str | None = "runs",
+    seed: int = 0,
+    n_eval_episodes: int = 5,
+    mpc_kwargs: dict[str, Any] | None = None,
+    sb3_kwargs: dict[str, dict[str, Any]] | None = None,
+    device: str = "auto",
+    verbose: int = 0,
+    progress_bar: bool = False,
+    print_table: bool = True,
+) -> ComparisonResult:
+    """Train MPCAgent and SB3 agents for the same env-step budget and evaluate them.
+
+    :param env_id: a pixel env id (``ccmbrl/PixelPendulum-v1``, ``ccmbrl/PixelCartPole-v1``, …)
+    :param total_timesteps: env steps each agent trains for
+    :param algos: names from :data:`ALGOS`; ``None``: :func:`default_algos` (MPC, PPO, SAC or DQN,
+        and SAC/DQN on the true state as the reference line)
+    :param tensorboard_log: shared log root; each agent writes ``<root>/<algo>_<N>``
+    :param seed: seed of every agent and of the evaluation start states
+    :param n_eval_episodes: evaluation episodes per agent (deterministic actions)
+    :param mpc_kwargs: extra ``MPCAgent`` arguments (e.g. ``dict(beta=0.5, planner="mppi")``);
+        by default ``learning_starts`` and ``train_freq`` are scaled to the budget
+    :param sb3_kwargs: extra arguments per SB3 agent, e.g. ``{"PPO": dict(n_steps=512)}``
+    :param device: torch device of every agent
+    :param verbose: verbosity of every agent (1 prints SB3's logger tables)
+    :param progress_bar: a progress bar per agent
+    :param print_table: print the markdown table at the end
+    :return: the evaluation returns (see :class:`ComparisonResult`)
+    """
+    if not isinstance(total_timesteps, (int, np.integer)) or total_timesteps < 2:
+        raise ValueError(f"total_timesteps={total_timesteps!r} must be an integer >= 2")
+    if not isinstance(n_eval_episodes, (int, np.integer)) or n_eval_episodes < 1:
+        raise ValueError(f"n_eval_episodes={n_eval_episodes!r} must be an integer >= 1")
+    probe = gym.make(env_id)
+    try:
+        state_env_id = base_env_id(probe)
+        discrete = isinstance(probe.action_space, gym.spaces.Discrete)
+    finally:
+        probe.close()
+    algos = tuple(default_algos(env_id) if algos is None else algos)
+    for algo in algos:
+        if algo not in ALGOS:
+            raise ValueError(f"unknown algo {algo!r}: choose from {ALGOS}")
+        if algo.startswith("SAC") and discrete:
+            raise ValueError(
+                f"{algo} needs continuous actions but {env_id} has Discrete ones: use DQN"
+            )
+        if algo.startswith("DQN") and not discrete:
+            raise ValueError(f"{algo} needs Discrete actions but {env_id} has a Box: use SAC")
+    sb3_kwargs = dict(sb3_kwargs or {})
+    unknown = set(sb3_kwargs) - set(ALGOS)
+    if unknown:
+        raise ValueError(f"sb3_kwargs has unknown algos {sorted(unknown)}: use names from {ALGOS}")
+
+    result = ComparisonResult(env_id, int(total_timesteps), tensorboard_log=tensorboard_log)
+    for algo in algos:
+        agent, env = _make_agent(
+            algo,
+            env_id,
+            state_env_id,
+            int(total_timesteps),
+            seed,
+            tensorboard_log,
+            verbose,
+            device,
+            dict(mpc_kwargs or {}),
+            sb3_kwargs,
+        )
+        start = time.perf_counter()
+        agent.learn(
+            total_timesteps=int(total_timesteps), tb_log_name=algo, progress_bar=progress_bar
+        )
+        train_seconds = time.perf_counter() - start
+        on_state = algo.endswith("-state")
+        eval_env = make_vec_env(state_env_id if on_state else env_id, n_envs=1)
+        eval_env.seed(seed + 10_000)  # the same start states for every agent
+        returns, _ = evaluate_policy(
+            agent,
+            eval_env,
+            n_eval_episodes=n_eval_episodes,
+            deterministic=True,
+            return_episode_rewards=True,
+        )
+        result.rows.append(
+            {
+                "algo": algo,
+                "observations": "state" if on_state else "pixels",
+                "mean_return": float(np.mean(returns)),
+                "std_return": float(np.std(returns)),
+                "n_eval_episodes": int(n_eval_episodes),
+                "train_seconds": float(train_seconds),
+                "run_dir": agent.logger.get_dir() if tensorboard_log is not None else None,
+            }
+        )
+        eval_env.close()
+        env.close()
+    if print_table:
+        print(result.to_markdown())
+    return result
+
+
+def plot_runs(
+    tensorboard_log: str | os.PathLike,
+    path: str | os.PathLike,
+    *,
+    tag: str = "rollout/ep_rew_mean",
+    runs: Sequence[str] | None = None,
+    title: str | None = None,
+) -> list[str]:
+    """Overlay one scalar of several TensorBoard runs (read with tensorboard's EventAccumulator).
+
+    :param tensorboard_log: the log root holding the run folders
+    :param path: image file to write (``.png``, ``.svg``, …), atomically
+    :param tag: the scalar to draw
+    :param runs: run folder names (default: every folder under the root that logged ``tag``)
+    :param title: figure title (default: the tag)
+    :return: the run names drawn
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    root = os.fspath(tensorboard_log)
+    if not os.path.isdir(root):
+        raise ValueError(
+            f"tensorboard_log={root!r} is not a folder: pass the root compare wrote to"
+        )
+    names = (
+        sorted(runs)
+        if runs is not None
+        else sorted(d for d in os.listdir(root) if os.path.isdir(os.path.join(root, d)))
+    )
+    fig, ax = plt.subplots(figsize=(7, 4))
+    drawn = []
+    for name in names:
+        acc = EventAccumulator(os.path.join(root, name), size_guidance={"scalars": 0})
+        acc.Reload()
+        if tag not in acc.Tags().get("scalars", []):
+            continue
+        events = acc.Scalars(tag)
+        ax.plot([e.step for e in events], [e.value for e in events], marker=".", label=name)
+        drawn.append(name)
+    if not drawn:
+        plt.close(fig)
+        raise ValueError(
+            f"no run under {root!r} logged {tag!r}: train agents with tensorboard_log={root!r}"
+        )
+    ax.set_xlabel("env steps")
+    ax.set_ylabel(tag)
+    ax.set_title(title or tag)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    out = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(out))
+    os.makedirs(folder, exist_ok=True)
+    stem, ext = os.path.splitext(out)
+    tmp = f"{stem}.tmp{os.getpid()}{ext}"
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, out)
+    return drawn

@@ -1,0 +1,120 @@
+"""Controllability of linear(ised) systems ``z' = A z + B a``: batched, differentiable, stable.
+
+Every function works on any leading batch dimensions, in float32 and float64, and back-propagates,
+so the same code serves the training regulariser and the evaluation metrics.
+
+The Gramian here is the finite-horizon one of the paper, ``W = C Cᵀ`` with the controllability
+matrix ``C = [B, AB, …, A^{n-1}B]``. Its eigenvalues are the squared singular values of ``C``, so
+both criteria are computed from ``C`` and never square its condition number.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def _check_pair(A: torch.Tensor, B: torch.Tensor) -> tuple[int, int]:
+    if A.dim() < 2 or A.shape[-1] != A.shape[-2]:
+        raise ValueError(f"A has shape {tuple(A.shape)}: pass square matrices of shape (..., n, n)")
+    if B.dim() < 2 or B.shape[-2] != A.shape[-1]:
+        raise ValueError(
+            f"B has shape {tuple(B.shape)} but A has shape {tuple(A.shape)}: "
+            "B must be (..., n, m) with the same n as A"
+        )
+    if not (torch.is_floating_point(A) and torch.is_floating_point(B)):
+        raise TypeError(f"A ({A.dtype}) and B ({B.dtype}) must be floating-point tensors")
+    return A.shape[-1], B.shape[-1]
+
+
+def controllability_matrix(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+    """Controllability matrix ``C = [B, AB, A²B, …, A^{n-1}B]``.
+
+    :param A: state matrices ``(..., n, n)``
+    :param B: input matrices ``(..., n, m)``
+    :return: ``(..., n, n·m)``
+    """
+    n, _ = _check_pair(A, B)
+    batch = torch.broadcast_shapes(A.shape[:-2], B.shape[:-2])
+    A = A.expand(*batch, n, n)
+    blocks = [B.expand(*batch, *B.shape[-2:])]
+    for _ in range(n - 1):
+        blocks.append(A @ blocks[-1])
+    return torch.cat(blocks, dim=-1)
+
+
+def gramian(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+    """Controllability Gramian ``W = C Cᵀ`` (symmetric positive semi-definite).
+
+    :param A: state matrices ``(..., n, n)``
+    :param B: input matrices ``(..., n, m)``
+    :return: ``(..., n, n)``
+    """
+    C = controllability_matrix(A, B)
+    return C @ C.transpose(-1, -2)
+
+
+def _check_eps(eps: float) -> float:
+    eps = float(eps)
+    if not eps >= 0.0:
+        raise ValueError(f"eps={eps} must be >= 0 (a small floor such as 1e-6)")
+    return eps
+
+
+def log_det_gramian(A: torch.Tensor, B: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """``ln det(W + eps·I)``, the paper's criterion, finite with finite gradients when ``eps > 0``.
+
+    With one input (``m = 1``) ``C`` is square and ``ln det W = 2 ln|det C|``; the floor is applied
+    on the singular values of ``C`` (``Σ ln(σᵢ² + eps)``, exactly ``ln det(W + eps·I)``), so an
+    uncontrollable pair gives a finite value and gradient instead of ``-inf``. With ``m > 1`` a
+    Cholesky factor of ``W + eps·I`` is used. ``eps = 0`` gives the exact value (``-inf`` when the
+    pair is uncontrollable).
+
+    :param A: state matrices ``(..., n, n)``
+    :param B: input matrices ``(..., n, m)``
+    :param eps: floor added to the Gramian's eigenvalues
+    :return: ``(...)``
+    """
+    eps = _check_eps(eps)
+    n, m = _check_pair(A, B)
+    C = controllability_matrix(A, B)
+    if m == 1 and eps == 0.0:
+        return 2.0 * torch.linalg.slogdet(C).logabsdet
+    if m == 1 or eps == 0.0:
+        # svdvals has stable gradients even for repeated or zero singular values
+        s = torch.linalg.svdvals(C)
+        return torch.log(s.square() + eps).sum(-1)
+    W = C @ C.transpose(-1, -2)
+    eye = torch.eye(n, dtype=W.dtype, device=W.device)
+    L = torch.linalg.cholesky(W + eps * eye)
+    return 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+
+
+def log_min_eig_gramian(A: torch.Tensor, B: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """``ln(λ_min(W) + eps)`` with ``λ_min(W) = σ_min(C)²`` (the paper's code's criterion).
+
+    Computed from the singular values of ``C`` rather than an eigen-decomposition of ``W``, which
+    would square the condition number; ``eps`` keeps the value and its gradient finite on
+    uncontrollable pairs.
+
+    :param A: state matrices ``(..., n, n)``
+    :param B: input matrices ``(..., n, m)``
+    :param eps: floor added to the smallest eigenvalue (``0`` for the exact value)
+    :return: ``(...)``
+    """
+    eps = _check_eps(eps)
+    _check_pair(A, B)
+    s_min = torch.linalg.svdvals(controllability_matrix(A, B))[..., -1]
+    return torch.log(s_min.square() + eps)
+
+
+def is_controllable(A: torch.Tensor, B: torch.Tensor, tol: float | None = None) -> torch.Tensor:
+    """Kalman rank test: ``rank C = n``.
+
+    :param A: state matrices ``(..., n, n)``
+    :param B: input matrices ``(..., n, m)``
+    :param tol: singular-value tolerance (default: torch's, relative to the largest)
+    :return: bool tensor ``(...)``
+    """
+    n, _ = _check_pair(A, B)
+    rank = torch.linalg.matrix_rank(controllability_matrix(A, B).detach(), atol=tol)
+    return rank == n

@@ -1,0 +1,171 @@
+"""Loss plugins for :func:`ccmbrl.training.fit`: extra terms added to a world model's own loss.
+
+A plugin is any callable ``plugin(model, batch, z) -> (loss, info)``: ``batch`` is the training
+batch (model-space actions), ``z`` the encoder mean of ``batch["obs"]`` (in the graph) and ``info``
+maps log keys to floats. :class:`ControllabilityLoss` is the first one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Protocol
+
+import torch
+
+from ccmbrl.control import log_det_gramian, log_min_eig_gramian
+from ccmbrl.models.base import WorldModel
+
+CRITERIA = ("log_det", "log_min_eig")
+
+
+class LossPlugin(Protocol):
+    """What :func:`~ccmbrl.training.fit` calls after the model's own loss on every batch."""
+
+    def __call__(
+        self, model: WorldModel, batch: Mapping[str, torch.Tensor], z: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """:return: ``(scalar loss to add, info of floats to log)``"""
+        ...
+
+
+class ControllabilityLoss:
+    """``−β · mean ln det W(z, a)`` (or ``ln λ_min W``): the paper's controllability regulariser.
+
+    ``W = C Cᵀ`` is the controllability Gramian of the model's linearisation ``(A, B)`` at the
+    batch's encoder means ``z`` and actions ``a``. Both criteria are logged every step, whichever
+    one is trained on.
+
+    With ``beta="auto"`` β follows dual ascent on the constraint ``mean ln det W ≥ target``:
+    after each step ``β ← clip(β + beta_lr·(target − mean ln det W), 0, beta_max)``.
+
+    :param beta: weight β ≥ 0, or ``"auto"`` (then ``target`` is required)
+    :param criterion: ``"log_det"`` (the paper: ``ln det W``) or ``"log_min_eig"`` (the paper's
+        code: ``ln λ_min(W)``)
+    :param jacobian: ``None`` to use ``model.linearize`` (for E2C, its ``jacobian`` setting), or
+        ``"autograd"`` for the true Jacobians of ``model.transition`` whatever the model does
+    :param eps: floor added to the Gramian's eigenvalues, keeping both criteria finite
+    :param target: constraint level for ``beta="auto"`` (on the trained criterion)
+    :param beta_lr: dual step size η for ``beta="auto"``
+    :param beta_init: starting β for ``beta="auto"``
+    :param beta_max: upper bound on β for ``beta="auto"``
+    """
+
+    def __init__(
+        self,
+        beta: float | str = 0.5,
+        criterion: str = "log_det",
+        jacobian: str | None = None,
+        eps: float = 1e-6,
+        target: float | None = None,
+        beta_lr: float = 0.01,
+        beta_init: float = 0.0,
+        beta_max: float = 100.0,
+    ) -> None:
+        if criterion not in CRITERIA:
+            raise ValueError(f"criterion={criterion!r} is unknown: choose one of {CRITERIA}")
+        if jacobian not in (None, "autograd"):
+            raise ValueError(
+                f"jacobian={jacobian!r} is unknown: pass None (the model's linearize) or 'autograd'"
+            )
+        if not float(eps) >= 0.0:
+            raise ValueError(f"eps={eps} must be >= 0 (a small floor such as 1e-6)")
+        self.auto = isinstance(beta, str)
+        if self.auto:
+            if beta != "auto":
+                raise ValueError(f"beta={beta!r} is not a number: pass a float >= 0 or 'auto'")
+            if target is None:
+                raise ValueError("beta='auto' needs target=<the mean criterion to reach>, e.g. 0.0")
+            if not (float(beta_lr) > 0.0 and 0.0 <= float(beta_init) <= float(beta_max)):
+                raise ValueError(
+                    f"beta_lr={beta_lr} must be > 0 and 0 <= beta_init={beta_init} <= "
+                    f"beta_max={beta_max}"
+                )
+            beta = float(beta_init)
+        elif isinstance(beta, bool) or not isinstance(beta, (int, float)):
+            raise TypeError(f"beta={beta!r} must be a float >= 0 or 'auto'")
+        if not float(beta) >= 0.0:
+            raise ValueError(f"beta={beta} must be >= 0: β = 0 is the unconstrained baseline")
+        self.beta = float(beta)
+        self.criterion, self.jacobian, self.eps = criterion, jacobian, float(eps)
+        self.target = None if target is None else float(target)
+        self.beta_lr, self.beta_max = float(beta_lr), float(beta_max)
+
+    def linearize(self, model: WorldModel, z: torch.Tensor, a: torch.Tensor):
+        """``(A, B)`` from the configured Jacobian source."""
+        if self.jacobian == "autograd":
+            return WorldModel.linearize(model, z, a)
+        return model.linearize(z, a)
+
+    def __call__(
+        self, model: WorldModel, batch: Mapping[str, torch.Tensor], z: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """The regulariser on one batch.
+
+        :param model: the world model being trained
+        :param batch: the batch (its ``action`` in model space)
+        :param z: encoder means of ``batch["obs"]`` ``(B, n)``
+        :return: ``(−β·mean criterion, info)``
+        """
+        a = torch.as_tensor(batch["action"], dtype=z.dtype, device=z.device)
+        info: dict[str, float] = {"controllability/beta": self.beta}
+        if self.beta == 0.0 and not self.auto:
+            # β = 0: log the criteria without building a graph through them
+            with torch.no_grad():
+                A, B = self.linearize(model, z.detach(), a)
+                info.update(self._logged(A, B))
+            return z.new_zeros(()), info
+        A, B = self.linearize(model, z, a)
+        if self.criterion == "log_det":
+            value = log_det_gramian(A, B, eps=self.eps).mean()
+            with torch.no_grad():
+                other = log_min_eig_gramian(A, B, eps=self.eps).mean()
+            info["controllability/log_det_W"] = value.item()
+            info["controllability/log_min_eig_W"] = other.item()
+        else:
+            value = log_min_eig_gramian(A, B, eps=self.eps).mean()
+            with torch.no_grad():
+                other = log_det_gramian(A, B, eps=self.eps).mean()
+            info["controllability/log_min_eig_W"] = value.item()
+            info["controllability/log_det_W"] = other.item()
+        loss = -self.beta * value
+        if self.auto:
+            # dual ascent on mean criterion >= target, applied for the next step
+            step = self.beta_lr * (self.target - value.item())
+            self.beta = min(max(self.beta + step, 0.0), self.beta_max)
+        return loss, info
+
+    def _logged(self, A: torch.Tensor, B: torch.Tensor) -> dict[str, float]:
+        return {
+            "controllability/log_det_W": log_det_gramian(A, B, eps=self.eps).mean().item(),
+            "controllability/log_min_eig_W": log_min_eig_gramian(A, B, eps=self.eps).mean().item(),
+        }
+
+    def __repr__(self) -> str:
+        beta = f"'auto' (now {self.beta:.4g}, target {self.target})" if self.auto else self.beta
+        return (
+            f"ControllabilityLoss(beta={beta}, criterion={self.criterion!r}, "
+            f"jacobian={self.jacobian!r}, eps={self.eps})"
+        )
+
+
+def controllability_metrics(
+    model: WorldModel,
+    z: torch.Tensor,
+    a: torch.Tensor,
+    *,
+    jacobian: str | None = None,
+    eps: float = 1e-6,
+) -> dict[str, float]:
+    """Mean ``ln det W`` and ``ln λ_min W`` of a model at ``(z, a)``, without gradients.
+
+    :param model: a world model
+    :param z: latents ``(B, n)``
+    :param a: model-space actions ``(B, m)``
+    :param jacobian: ``None`` (the model's linearize) or ``"autograd"``
+    :param eps: eigenvalue floor
+    :return: ``{"controllability/log_det_W": …, "controllability/log_min_eig_W": …}``
+    """
+    plugin = ControllabilityLoss(beta=0.0, jacobian=jacobian, eps=eps)
+    with torch.no_grad():
+        A, B = plugin.linearize(model, z, a)
+        return plugin._logged(A, B)

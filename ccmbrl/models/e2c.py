@@ -1,0 +1,232 @@
+"""Embed to Control (Watter et al. 2015) with the paper's architectures and both transition forms."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ccmbrl.models.base import WorldModel, register_model
+from ccmbrl.models.nets import ConvDecoder, ConvEncoder, resolve_architecture
+
+TRANSITION_FORMS = ("full", "rank1")
+JACOBIANS = ("model", "autograd")
+
+#: Per-architecture defaults (paper appendix and REFERENCE.md): latent size and the KL weight λ of
+#: the transition term, plus the learning rate and batch size the paper trained with.
+PRESETS: dict[str, dict[str, Any]] = {
+    "pendulum": {"latent_dim": 2, "lam": 0.45, "lr": 3e-4, "batch_size": 256},
+    "cartpole": {"latent_dim": 4, "lam": 1.0, "lr": 1e-4, "batch_size": 64},
+    "generic": {"latent_dim": 4, "lam": 0.45, "lr": 3e-4, "batch_size": 256},
+}
+
+
+def bernoulli_nll(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Bernoulli cross-entropy summed over pixels, averaged over the batch.
+
+    :param logits: decoder logits ``(B, F, H, W)``
+    :param target: pixel intensities in [0, 1], same shape
+    :return: scalar
+    """
+    return F.binary_cross_entropy_with_logits(logits, target, reduction="sum") / logits.shape[0]
+
+
+@register_model
+class E2C(WorldModel):
+    """Embed to Control: a VAE with locally linear latent dynamics ``z' = A(z)z + B(z)a + o(z)``.
+
+    Loss (per batch mean): Bernoulli cross-entropy of ``o_t`` and of the predicted ``o_{t+1}``,
+    ``KL(q(z_t) ‖ N(0, I))`` and ``λ·KL(q̂(z_{t+1}) ‖ q(z_{t+1}|o_{t+1}))``, where the prediction
+    ``q̂ = N(A μ + B a + o, A Σ Aᵀ)`` pushes the encoder's covariance through the dynamics (Watter).
+
+    :param obs_shape: ``(frames, H, W)``
+    :param action_dim: model-side action size ``m``
+    :param latent_dim: latent size ``n`` (default: the architecture's preset)
+    :param architecture: ``"auto"`` (pendulum for 48×48, cart-pole for 80×80, else generic),
+        ``"pendulum"``, ``"cartpole"`` or ``"generic"``
+    :param transition_form: ``"full"`` (an n×n ``A = I + head(z)``, as the paper's code) or
+        ``"rank1"`` (``A = I + v rᵀ``, as Watter et al.)
+    :param jacobian: what :meth:`linearize` returns: ``"model"`` (the explicit ``A(z), B(z)``
+        heads, as the paper's code) or ``"autograd"`` (the true Jacobians of :meth:`transition`)
+    :param lam: weight λ of the transition KL (default: the preset, 0.45 for the pendulum)
+    :param hidden: width of the transition MLP's two hidden layers
+    """
+
+    def __init__(
+        self,
+        obs_shape: tuple[int, ...],
+        action_dim: int,
+        latent_dim: int | None = None,
+        *,
+        architecture: str = "auto",
+        transition_form: str = "full",
+        jacobian: str = "model",
+        lam: float | None = None,
+        hidden: int = 100,
+    ) -> None:
+        arch = resolve_architecture(architecture, tuple(obs_shape))
+        preset = PRESETS[arch]
+        super().__init__(
+            obs_shape, action_dim, preset["latent_dim"] if latent_dim is None else latent_dim
+        )
+        if transition_form not in TRANSITION_FORMS:
+            raise ValueError(
+                f"transition_form={transition_form!r} is unknown: choose one of {TRANSITION_FORMS}"
+            )
+        if jacobian not in JACOBIANS:
+            raise ValueError(f"jacobian={jacobian!r} is unknown: choose one of {JACOBIANS}")
+        lam = preset["lam"] if lam is None else float(lam)
+        if not lam >= 0.0:
+            raise ValueError(f"lam={lam} must be >= 0 (the paper uses 0.45 for the pendulum)")
+        self.architecture, self.transition_form, self.jacobian = arch, transition_form, jacobian
+        self.lam, self.hidden = lam, int(hidden)
+        n, m = self.latent_dim, self.action_dim
+        self.encoder = ConvEncoder(self.obs_shape, 2 * n, arch)
+        self.decoder = ConvDecoder(self.encoder, self.obs_shape, n, arch)
+        a_size = n * n if transition_form == "full" else 2 * n
+        self.heads_sizes = (a_size, n * m, n)
+        # ELU keeps A(z), B(z) and the autograd Jacobians smooth in z (planners linearise them)
+        self.trans = nn.Sequential(
+            nn.Linear(n, self.hidden),
+            nn.ELU(),
+            nn.Linear(self.hidden, self.hidden),
+            nn.ELU(),
+            nn.Linear(self.hidden, sum(self.heads_sizes)),
+        )
+        # start near z' = z: A = I + small, B and o small
+        with torch.no_grad():
+            self.trans[-1].weight.mul_(0.1)
+            self.trans[-1].bias.zero_()
+
+    # -- building blocks -----------------------------------------------------------------------
+    def dynamics(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The transition heads at ``z``: ``A (..., n, n)``, ``B (..., n, m)``, ``o (..., n)``.
+
+        :param z: latents ``(..., n)``
+        :return: ``(A, B, o)``
+        """
+        n, m = self.latent_dim, self.action_dim
+        a_par, b_par, o = self.trans(z).split(self.heads_sizes, dim=-1)
+        eye = torch.eye(n, dtype=z.dtype, device=z.device)
+        if self.transition_form == "full":
+            A = eye + a_par.reshape(*z.shape[:-1], n, n)
+        else:
+            v, r = a_par.split(n, dim=-1)
+            A = eye + v.unsqueeze(-1) * r.unsqueeze(-2)
+        return A, b_par.reshape(*z.shape[:-1], n, m), o
+
+    def encode(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        """Diagonal Gaussian posterior ``q(z|o)``.
+
+        :param obs: ``(..., F, H, W)`` uint8 or float in [0, 1]
+        :return: Normal with batch shape ``(..., n)``
+        """
+        x = self.preprocess(obs)
+        lead = x.shape[:-3]
+        mean, log_var = self.encoder(x.reshape(-1, *self.obs_shape)).chunk(2, dim=-1)
+        std = torch.exp(0.5 * log_var.clamp(-20.0, 10.0))
+        return torch.distributions.Normal(
+            mean.reshape(*lead, -1), std.reshape(*lead, -1), validate_args=False
+        )
+
+    def decode_logits(self, z: torch.Tensor) -> torch.Tensor:
+        """Pixel logits ``(..., F, H, W)`` for latents ``(..., n)``."""
+        out = self.decoder(z.reshape(-1, self.latent_dim))
+        return out.reshape(*z.shape[:-1], *self.obs_shape)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """Pixel probabilities in [0, 1] for latents ``(..., n)``.
+
+        :param z: latents
+        :return: ``(..., F, H, W)``
+        """
+        return torch.sigmoid(self.decode_logits(z))
+
+    def transition(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Next-latent mean ``A(z) z + B(z) a + o(z)``.
+
+        :param z: latents ``(..., n)``
+        :param a: model-space actions ``(..., m)``
+        :return: ``(..., n)``
+        """
+        A, B, o = self.dynamics(z)
+        return (A @ z.unsqueeze(-1) + B @ a.unsqueeze(-1)).squeeze(-1) + o
+
+    def linearize(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(A, B)`` at ``(z, a)``: the explicit heads (``jacobian="model"``) or autograd Jacobians.
+
+        :param z: latents ``(..., n)``
+        :param a: model-space actions ``(..., m)``
+        :return: ``A (..., n, n)``, ``B (..., n, m)``
+        """
+        if self.jacobian == "autograd":
+            return super().linearize(z, a)
+        batch = torch.broadcast_shapes(z.shape[:-1], a.shape[:-1])
+        A, B, _ = self.dynamics(z.expand(*batch, z.shape[-1]))
+        return A, B
+
+    # -- objective -----------------------------------------------------------------------------
+    def loss(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, Any]]:
+        """E2C's negative bound on a batch of ``obs``, ``action`` (model space), ``next_obs``.
+
+        :param batch: mapping or TensorDict
+        :return: ``(loss, info)`` with ``train/recon_bce``, ``train/pred_bce``, ``train/kl``,
+            ``train/kl_transition``, ``train/model_loss`` and the encoder mean in ``_z``
+        """
+        x = self.preprocess(batch["obs"])
+        x_next = self.preprocess(batch["next_obs"])
+        a = torch.as_tensor(batch["action"], dtype=x.dtype, device=x.device)
+        b = x.shape[0]
+        # one encoder pass over o_t and o_{t+1} together (fewer, larger kernels)
+        q = self.encode(torch.cat([x, x_next]))
+        mu, mu_next = q.loc.split(b)
+        std, std_next = q.scale.split(b)
+        z = mu + std * torch.randn_like(mu)
+        A, B, o = self.dynamics(z)
+        Bu_o = (B @ a.unsqueeze(-1)).squeeze(-1) + o
+        # the same noise pushed through A: z' = A z + B a + o  ~  N(A μ + B a + o, A Σ Aᵀ)
+        z_pred = (A @ z.unsqueeze(-1)).squeeze(-1) + Bu_o
+        m_pred = (A @ mu.unsqueeze(-1)).squeeze(-1) + Bu_o
+
+        logits = self.decode_logits(torch.cat([z, z_pred]))
+        recon = bernoulli_nll(logits[:b], x)
+        pred = bernoulli_nll(logits[b:], x_next)
+        kl = (0.5 * (mu.square() + std.square() - 1.0) - torch.log(std)).sum(-1).mean()
+        kl_trans = _kl_pushforward(m_pred, A, std, mu_next, std_next).mean()
+        total = recon + pred + kl + self.lam * kl_trans
+        info: dict[str, Any] = {
+            "train/recon_bce": recon.item(),
+            "train/pred_bce": pred.item(),
+            "train/kl": kl.item(),
+            "train/kl_transition": kl_trans.item(),
+            "train/model_loss": total.item(),
+            "_z": mu,
+        }
+        return total, info
+
+    def config(self) -> dict[str, Any]:
+        """Constructor arguments as JSON-serialisable values."""
+        return {
+            **super().config(),
+            "architecture": self.architecture,
+            "transition_form": self.transition_form,
+            "jacobian": self.jacobian,
+            "lam": self.lam,
+            "hidden": self.hidden,
+        }
+
+
+def _kl_pushforward(
+    m1: torch.Tensor, A: torch.Tensor, std: torch.Tensor, m2: torch.Tensor, std2: torch.Tensor
+) -> torch.Tensor:
+    """``KL(N(m1, A diag(std²) Aᵀ) ‖ N(m2, diag(std2²)))`` per row, in closed form."""
+    var2 = std2.square()
+    trace = (A.square() * std.square().unsqueeze(-2)).sum(-1).div(var2).sum(-1)
+    maha = (m2 - m1).square().div(var2).sum(-1)
+    # ln det(A Σ Aᵀ) = ln det(A)² + Σ ln σ²; the floor keeps a (rare) singular A finite
+    logdet1 = torch.log(torch.linalg.det(A).square() + 1e-8) + 2.0 * torch.log(std).sum(-1)
+    logdet2 = torch.log(var2).sum(-1)
+    return 0.5 * (trace + maha - m1.shape[-1] + logdet2 - logdet1)

@@ -1,0 +1,235 @@
+"""StateOracle: a world model whose latent is the true state and whose transition is the true physics.
+
+It is the physical limit for control quality: a planner driving a :class:`StateOracle` shows what
+that planner can do with perfect dynamics, so a learned model can be judged against it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from ccmbrl.models.base import WorldModel
+
+# Gymnasium's defaults (Pendulum-v1 and CartPole-v1 __init__), used when no env instance is given.
+_PENDULUM = {"dt": 0.05, "g": 10.0, "m": 1.0, "l": 1.0, "max_speed": 8.0, "max_torque": 2.0}
+_CARTPOLE = {
+    "dt": 0.02,
+    "gravity": 9.8,
+    "masscart": 1.0,
+    "masspole": 0.1,
+    "length": 0.5,
+    "force_mag": 10.0,
+    "kinematics_integrator": "euler",
+}
+_OBS_SHAPES = {"Pendulum": (2, 48, 48), "CartPole": (2, 80, 80)}
+
+
+def _family(base_id: str) -> str:
+    """``"Pendulum"`` or ``"CartPole"`` for a Gymnasium id such as ``"Pendulum-v1"``."""
+    if not isinstance(base_id, str):
+        raise TypeError(f"base_id={base_id!r} is not a string: pass e.g. 'Pendulum-v1'")
+    name = base_id.split("/")[-1].split("-v")[0]
+    if name in _OBS_SHAPES:
+        return name
+    hint = (
+        " (that looks like a pixel env id: pass its base id, e.g. ccmbrl.envs.base_env_id(env))"
+        if "/" in base_id or name.startswith("Pixel")
+        else ""
+    )
+    raise ValueError(
+        f"base_id={base_id!r} is not supported: StateOracle knows 'Pendulum-v1' and "
+        f"'CartPole-v1'{hint}"
+    )
+
+
+class StateOracle(WorldModel):
+    """A :class:`~ccmbrl.models.base.WorldModel` for Pendulum and CartPole with exact dynamics.
+
+    Latents are the true state: Pendulum ``(cos θ, sin θ, θ̇)`` (the angle as cos/sin so that it
+    wraps), CartPole ``(x, ẋ, θ, θ̇)`` (the pole never leaves ±12°, so θ stays raw).
+    :meth:`transition` is Gymnasium's step written in torch (same equations, clipping and
+    integrator), on model-space actions: Pendulum ``a ∈ [-1, 1]`` → torque ``u = max_torque · a``;
+    CartPole a one-hot ``(left, right)`` → force ``force_mag · (right − left)``.
+    :meth:`linearize` is the base class's autograd Jacobian of :meth:`transition`, so iLQR runs on it.
+
+    The oracle cannot see pixels: :meth:`encode` takes true states ``(..., d)`` (e.g.
+    ``info["state"]`` or ``env.unwrapped.state``), and raises a clear error on images.
+
+    :param base_id: Gymnasium id of the base env, ``"Pendulum-v1"`` or ``"CartPole-v1"``
+        (ignored when ``env`` is given)
+    :param dt: integration step in seconds (Pendulum ``dt``, CartPole ``tau``); default the env's
+    :param env: an env (any wrappers, pixel env included); its unwrapped physics constants
+        (dt, masses, limits, integrator) are copied, so the oracle matches that env exactly
+    :param obs_shape: observation shape of the pixel env this oracle stands in for
+        (only recorded, never read); default ``(2, 48, 48)`` Pendulum, ``(2, 80, 80)`` CartPole
+    """
+
+    def __init__(
+        self,
+        base_id: str = "Pendulum-v1",
+        *,
+        dt: float | None = None,
+        env: gym.Env | None = None,
+        obs_shape: tuple[int, ...] | None = None,
+    ) -> None:
+        if env is not None:
+            family, params = self._params_from_env(env)
+        else:
+            family = _family(base_id)
+            params = dict(_PENDULUM if family == "Pendulum" else _CARTPOLE)
+        if dt is not None:
+            if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+                raise ValueError(f"dt={dt!r} must be a positive number of seconds, e.g. 0.05")
+            params["dt"] = float(dt)
+        shape = tuple(obs_shape) if obs_shape is not None else _OBS_SHAPES[family]
+        latent_dim, action_dim = (3, 1) if family == "Pendulum" else (4, 2)
+        super().__init__(shape, action_dim, latent_dim)
+        self.family = family
+        self.base_id = "Pendulum-v1" if family == "Pendulum" else "CartPole-v1"
+        self.params = params
+        self.dt = params["dt"]
+        self.state_dim = 2 if family == "Pendulum" else 4
+
+    @staticmethod
+    def _params_from_env(env: gym.Env) -> tuple[str, dict[str, Any]]:
+        base = env.unwrapped
+        name = type(base).__name__
+        if name == "PendulumEnv":
+            return "Pendulum", {k: float(getattr(base, k)) for k in _PENDULUM}
+        if name == "CartPoleEnv":
+            params = {k: getattr(base, k) for k in _CARTPOLE if k != "dt"}
+            params["dt"] = float(base.tau)
+            return "CartPole", params
+        raise ValueError(
+            f"env {env!r} wraps {name}, which StateOracle does not know: it supports "
+            "Pendulum-v1 and CartPole-v1"
+        )
+
+    @property
+    def action_space(self) -> gym.Space:
+        """The base env's action space (Pendulum ``Box(-max_torque, max_torque, (1,))``, CartPole
+        ``Discrete(2)``)."""
+        if self.family == "Pendulum":
+            t = float(self.params["max_torque"])
+            return gym.spaces.Box(-t, t, (1,), np.float32)
+        return gym.spaces.Discrete(2)
+
+    # -- states <-> latents ---------------------------------------------------------------------
+    def state_to_latent(self, state: Any) -> torch.Tensor:
+        """True states ``(..., d)`` → latents ``(..., n)``.
+
+        :param state: Pendulum ``(θ, θ̇)`` or CartPole ``(x, ẋ, θ, θ̇)``, numpy or torch
+        :return: float tensor (float32, or the dtype of a floating tensor input)
+        """
+        if torch.is_tensor(state) and torch.is_floating_point(state):
+            s = state
+        else:
+            s = torch.as_tensor(np.asarray(state), dtype=torch.float32)
+        if s.dim() == 0 or s.shape[-1] != self.state_dim:
+            raise ValueError(
+                f"state of shape {tuple(s.shape)} is not a {self.family} state: pass shape "
+                f"(..., {self.state_dim}), e.g. info['state'] or env.unwrapped.state"
+            )
+        if not torch.isfinite(s).all():
+            raise ValueError("state contains NaN or inf: pass a finite true state")
+        if self.family == "Pendulum":
+            th, thdot = s[..., 0], s[..., 1]
+            return torch.stack([torch.cos(th), torch.sin(th), thdot], dim=-1)
+        return s.clone()
+
+    def latent_to_state(self, z: torch.Tensor) -> torch.Tensor:
+        """Latents ``(..., n)`` → true states ``(..., d)`` (Pendulum θ = atan2(sin, cos) ∈ (−π, π]).
+
+        :param z: latents
+        :return: states
+        """
+        z = torch.as_tensor(z)
+        if self.family == "Pendulum":
+            return torch.stack([torch.atan2(z[..., 1], z[..., 0]), z[..., 2]], dim=-1)
+        return z.clone()
+
+    # -- the WorldModel interface ---------------------------------------------------------------
+    def encode(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        """A (near-)point-mass posterior at the latent of true states ``(..., d)``.
+
+        :param obs: true states ``(..., d)``; images are refused, since the oracle sees no pixels
+        :return: Normal with mean :meth:`state_to_latent` and a tiny scale
+        """
+        x = torch.as_tensor(obs)
+        if x.dim() >= 3 and tuple(x.shape[-3:]) == self.obs_shape:
+            raise ValueError(
+                f"StateOracle cannot encode images of shape {tuple(x.shape)}: it has no encoder. "
+                "Pass the true state instead, e.g. oracle.state_to_latent(info['state']) or "
+                "oracle.encode(env.unwrapped.state)"
+            )
+        loc = self.state_to_latent(obs)
+        return torch.distributions.Normal(loc, torch.full_like(loc, 1e-6))
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """Not available: the oracle has no pixels (render states with ``ccmbrl.envs.render_states``).
+
+        :param z: latents
+        :raises TypeError: always
+        """
+        raise TypeError(
+            "StateOracle has no decoder: turn latents into states with oracle.latent_to_state(z) "
+            "and render them with ccmbrl.envs.render_states(base_id, states, size)"
+        )
+
+    def loss(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        """Not available: the oracle is exact and has nothing to fit.
+
+        :param batch: a training batch
+        :raises TypeError: always
+        """
+        raise TypeError("StateOracle is exact and has no parameters: there is nothing to fit")
+
+    def transition(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Gymnasium's step in torch on latents ``(..., n)`` and model actions ``(..., m)``.
+
+        :param z: latents
+        :param a: model-space actions (Pendulum ``[-1, 1]``, CartPole one-hot)
+        :return: next latents ``(..., n)``, in the dtype of ``z``
+        """
+        a = a.to(z.dtype)
+        p = self.params
+        dt = p["dt"]
+        if self.family == "Pendulum":
+            th = torch.atan2(z[..., 1], z[..., 0])
+            thdot = z[..., 2]
+            # Model space [-1, 1] -> torque, then Gymnasium's clip (a no-op inside the Box).
+            u = (a[..., 0] * p["max_torque"]).clamp(-p["max_torque"], p["max_torque"])
+            acc = 3.0 * p["g"] / (2.0 * p["l"]) * torch.sin(th) + 3.0 / (p["m"] * p["l"] ** 2) * u
+            newthdot = (thdot + acc * dt).clamp(-p["max_speed"], p["max_speed"])
+            newth = th + newthdot * dt
+            return torch.stack([torch.cos(newth), torch.sin(newth), newthdot], dim=-1)
+        x, x_dot, theta, theta_dot = z.unbind(-1)
+        force = p["force_mag"] * (a[..., 1] - a[..., 0])
+        total_mass = p["masspole"] + p["masscart"]
+        polemass_length = p["masspole"] * p["length"]
+        cos, sin = torch.cos(theta), torch.sin(theta)
+        temp = (force + polemass_length * theta_dot**2 * sin) / total_mass
+        thetaacc = (p["gravity"] * sin - cos * temp) / (
+            p["length"] * (4.0 / 3.0 - p["masspole"] * cos**2 / total_mass)
+        )
+        xacc = temp - polemass_length * thetaacc * cos / total_mass
+        if p["kinematics_integrator"] == "euler":
+            x, x_dot = x + dt * x_dot, x_dot + dt * xacc
+            theta, theta_dot = theta + dt * theta_dot, theta_dot + dt * thetaacc
+        else:  # Gymnasium's semi-implicit Euler
+            x_dot = x_dot + dt * xacc
+            x = x + dt * x_dot
+            theta_dot = theta_dot + dt * thetaacc
+            theta = theta + dt * theta_dot
+        return torch.stack([x, x_dot, theta, theta_dot], dim=-1)
+
+    def config(self) -> dict[str, Any]:
+        """JSON-serialisable constructor arguments (physics constants other than dt are the defaults
+        of ``base_id`` unless the oracle was built from an env)."""
+        return {"base_id": self.base_id, "dt": self.dt, "obs_shape": list(self.obs_shape)}

@@ -1,0 +1,210 @@
+"""``PixelObservation``: stacked low-resolution grayscale frames as the observation of any env."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from ccmbrl.envs.renderers import _check_size, get_renderer, render_batch
+from gymnasium.wrappers import (
+    AddRenderObservation,
+    FrameStackObservation,
+    GrayscaleObservation,
+    ResizeObservation,
+)
+
+
+def _check_frames(frames: Any) -> int:
+    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
+        raise ValueError(f"frames={frames!r} must be an integer >= 1: pass e.g. frames=2")
+    return int(frames)
+
+
+class PixelObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Observations are uint8 ``(frames, H, W)`` grayscale images of the scene.
+
+    Frame 0 is the oldest image and the last frame the current one; on reset every frame is the
+    first image (Gymnasium's ``FrameStackObservation`` padding). ``info["state"]`` holds a float64
+    copy of the true state (``env.unwrapped.state``) after reset and every step.
+
+    With ``renderer=None`` the frames come from the env's own ``render()`` through Gymnasium's
+    wrappers (``AddRenderObservation`` → ``GrayscaleObservation`` → ``ResizeObservation`` →
+    ``FrameStackObservation``); the env must have ``render_mode="rgb_array"``. With a renderer (a
+    callable ``renderer(state, size) -> uint8 (H, W)`` or a key of ``RENDERERS``) the frames are
+    drawn straight from ``env.unwrapped.state``, which is far faster.
+
+    :param env: the env to wrap
+    :param size: image size ``(H, W)``
+    :param frames: number of stacked frames
+    :param renderer: ``None`` (use ``env.render()``), a callable, or a key of ``RENDERERS``
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        size: Sequence[int] = (48, 48),
+        frames: int = 2,
+        renderer: str | Callable[..., np.ndarray] | None = None,
+    ) -> None:
+        self.size = _check_size(size)
+        self.frames = _check_frames(frames)
+        gym.utils.RecordConstructorArgs.__init__(
+            self, size=self.size, frames=self.frames, renderer=renderer
+        )
+        #: Gymnasium id of the base env, read before an outer ``gym.make`` renames the spec
+        self.base_env_id: str | None = env.spec.id if env.spec is not None else None
+        self.renderer = None if renderer is None else get_renderer(renderer)
+        if self.renderer is None:
+            if env.render_mode != "rgb_array":
+                raise ValueError(
+                    f"{self.base_env_id or env!r} has render_mode={env.render_mode!r} and no "
+                    "renderer was given: create it with gym.make(..., render_mode='rgb_array') "
+                    "or pass renderer=callable(state, size) -> uint8 (H, W)"
+                )
+            self._gray = GrayscaleObservation(AddRenderObservation(env, render_only=True))
+            self._resize = ResizeObservation(self._gray, self.size)
+            self._stack = FrameStackObservation(self._resize, self.frames, padding_type="reset")
+            super().__init__(self._stack)
+        else:
+            super().__init__(env)
+            self._obs = np.zeros((self.frames, *self.size), dtype=np.uint8)
+        self.observation_space = gym.spaces.Box(
+            0, 255, shape=(self.frames, *self.size), dtype=np.uint8
+        )
+
+    # -- true state ----------------------------------------------------------------------------
+    def _true_state(self) -> np.ndarray | None:
+        state = getattr(self.env.unwrapped, "state", None)
+        return None if state is None else np.array(state, dtype=np.float64)
+
+    def _with_state(self, info: dict[str, Any]) -> dict[str, Any]:
+        state = self._true_state()
+        if state is not None:
+            info = dict(info)
+            info["state"] = state
+        return info
+
+    # -- frames ----------------------------------------------------------------------------------
+    def render_frames(self, states: np.ndarray) -> np.ndarray:
+        """Images of the given true states, as this wrapper would draw them.
+
+        :param states: true states, shape ``(N, d)``
+        :return: uint8 images ``(N, H, W)``
+        """
+        states = np.asarray(states, dtype=np.float64)
+        if self.renderer is not None:
+            return render_batch(self.renderer, states, self.size)
+        # Gymnasium's own chain: put each state in the env, render, gray, resize; then restore.
+        base = self.env.unwrapped
+        saved = getattr(base, "state", None)
+        out = np.empty((len(states), *self.size), dtype=np.uint8)
+        try:
+            for i, s in enumerate(states):
+                base.state = s.copy()
+                out[i] = self._resize.observation(self._gray.observation(base.render()))
+        finally:
+            base.state = saved
+        return out
+
+    def set_state(self, state: np.ndarray) -> np.ndarray:
+        """Put the base env in ``state`` with an at-rest history (every frame its image).
+
+        :param state: the true state to set, shape ``(d,)``
+        :return: the new observation ``(frames, H, W)``
+        """
+        base = self.env.unwrapped
+        state = np.array(state, dtype=np.float64).reshape(-1)
+        base.state = state.copy()
+        if hasattr(base, "steps_beyond_terminated"):  # CartPole: a fresh, non-terminal episode
+            base.steps_beyond_terminated = None
+        if hasattr(base, "last_u"):  # Pendulum: no torque arrow in its own render
+            base.last_u = None
+        frame = self.render_frames(state[None])[0]
+        if self.renderer is not None:
+            self._obs[:] = frame
+            return self._obs.copy()
+        for _ in range(self.frames):
+            self._stack.obs_queue.append(frame.copy())
+        return np.stack(list(self._stack.obs_queue)).astype(np.uint8)
+
+    # -- gymnasium API ---------------------------------------------------------------------------
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset the env; the history is padded with the first image.
+
+        :param seed: seed of the base env's reset
+        :param options: reset options of the base env
+        :return: ``(obs, info)`` with ``info["state"]``
+        """
+        obs, info = self.env.reset(seed=seed, options=options)
+        if self.renderer is not None:
+            self._obs[:] = self.renderer(self._true_state(), self.size)
+            obs = self._obs.copy()
+        return obs, self._with_state(info)
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Step the env and push the new image onto the frame stack.
+
+        :param action: an action of the env's action space
+        :return: ``(obs, reward, terminated, truncated, info)`` with ``info["state"]``
+        """
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if self.renderer is not None:
+            self._obs[:-1] = self._obs[1:]
+            self._obs[-1] = self.renderer(self._true_state(), self.size)
+            obs = self._obs.copy()
+        return obs, reward, terminated, truncated, self._with_state(info)
+
+
+def find_pixel_wrapper(env: gym.Env) -> PixelObservation:
+    """The :class:`PixelObservation` layer inside a (possibly further wrapped) env.
+
+    :param env: a pixel env, e.g. from ``gym.make("ccmbrl/PixelPendulum-v1")``
+    :return: its ``PixelObservation`` wrapper
+    """
+    layer = env
+    while isinstance(layer, gym.Wrapper):
+        if isinstance(layer, PixelObservation):
+            return layer
+        layer = layer.env
+    raise TypeError(
+        f"{env!r} has no PixelObservation wrapper: create it with gym.make('ccmbrl/Pixel...') or "
+        "wrap it with ccmbrl.envs.PixelObservation(env, size=(H, W))"
+    )
+
+
+def reset_to_state(
+    env: gym.Env, state: np.ndarray, *, seed: int | None = None
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """Reset a pixel env, then put its base env in ``state`` at rest (every frame shows ``state``).
+
+    :param env: a pixel env (anything wrapping a :class:`PixelObservation`)
+    :param state: the true state to start from, shape ``(d,)``
+    :param seed: seed of the reset
+    :return: ``(obs, info)``: the new observation and the reset info with ``info["state"]``
+    """
+    pixel = find_pixel_wrapper(env)
+    _, info = env.reset(seed=seed)
+    obs = pixel.set_state(state)
+    return obs, pixel._with_state(info)
+
+
+def base_env_id(env: gym.Env) -> str:
+    """The Gymnasium id of the base env under a pixel env (e.g. ``"Pendulum-v1"``).
+
+    :param env: a pixel env or a plain Gymnasium env
+    :return: the base env id
+    """
+    try:
+        found = find_pixel_wrapper(env).base_env_id
+    except TypeError:
+        found = env.unwrapped.spec.id if env.unwrapped.spec is not None else None
+    if found is None:
+        raise ValueError(
+            f"cannot tell the base env id of {env!r}: create the base env with gym.make(id) so it "
+            "carries a spec"
+        )
+    return found
