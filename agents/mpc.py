@@ -15,7 +15,6 @@ import gymnasium as gym
 import numpy as np
 import torch
 from ccmbrl.agents.policy import MPCPolicy
-from ccmbrl.data import TransitionDataset
 from ccmbrl.envs import base_env_id, reset_to_state
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
@@ -26,6 +25,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
+from ccmbrl.data import TransitionDataset
 from ccmbrl.losses import ControllabilityLoss
 from ccmbrl.models import MODELS
 from ccmbrl.models.base import WorldModel, space_action_dim
@@ -244,7 +244,9 @@ class MPCAgent(BaseAlgorithm):
                 default_goal = None  # planning knows the pendulum and the cart-pole only
             if self.horizon is None:
                 known = default_goal is not None
-                self.horizon = int(default_horizon(self.base_env_id, _env_dt(probe))) if known else 10
+                self.horizon = (
+                    int(default_horizon(self.base_env_id, _env_dt(probe))) if known else 10
+                )
             if self.goal_state is None:
                 if default_goal is None:
                     raise ValueError(

@@ -44,8 +44,8 @@ def check_env_id(env_id: str) -> str:
         return env_id
     close = difflib.get_close_matches(env_id, list(gym.registry), n=3, cutoff=0.5)
     pixel = sorted(k for k in gym.registry if k.startswith("ccmbrl/"))
-    hint = f"did you mean {', '.join(close)}?" if close else f"pixel envs: {', '.join(pixel)}"
-    raise CLIError(f"unknown env id {env_id!r}: {hint}")
+    hint = f" (closest registered ids: {', '.join(close)})" if close else ""
+    raise CLIError(f"unknown env id {env_id!r}: use a pixel env, one of {', '.join(pixel)}{hint}")
 
 
 def check_out_dir(path: str | os.PathLike) -> Path:
@@ -96,7 +96,7 @@ def parse_env_kwargs(items: Sequence[str] | None, env_id: str) -> dict[str, Any]
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key.isidentifier():
-            raise CLIError(f"--env-kwarg {item!r} is not KEY=VALUE: write e.g. --env-kwarg dt=0.1")
+            raise CLIError(f"{item!r} is not KEY=VALUE: write e.g. --env-kwarg dt=0.1")
         try:
             out[key] = json.loads(value)
         except json.JSONDecodeError:
@@ -286,6 +286,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     }
     if args.env_kwarg is not None:
         overrides["env_kwargs"] = parse_env_kwargs(args.env_kwarg, env_id)
+    if args.model_kwarg:
+        overrides["model_kwargs"] = parse_env_kwargs(args.model_kwarg, env_id)
     cfg = make_config(env_id, quick=args.quick, **overrides)
     result = run_sweep(
         env_id,
@@ -405,6 +407,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--starts", type=int, help="MPC start states per model")
     sp.add_argument("--steps", type=int, help="MPC steps per episode")
     sp.add_argument("--no-oracle", action="store_true", help="skip the StateOracle reference")
+    sp.add_argument(
+        "--model-kwarg",
+        action="append",
+        metavar="KEY=VALUE",
+        help="world-model argument, repeatable (e.g. architecture=generic)",
+    )
 
     sp = add("compare", cmd_compare, "MPC agent vs Stable-Baselines3 agents on one env")
     env_args(sp, required=False)

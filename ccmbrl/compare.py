@@ -137,10 +137,11 @@ def _make_agent(
     device: str,
     mpc_kwargs: dict[str, Any],
     sb3_kwargs: dict[str, dict[str, Any]],
+    env_kwargs: dict[str, Any] | None,
 ) -> tuple[BaseAlgorithm, Any]:
     """Build one agent with its training env; returns ``(agent, vec_env)``."""
     if algo == "MPC":
-        env = make_vec_env(env_id, n_envs=1, seed=seed)
+        env = make_vec_env(env_id, n_envs=1, seed=seed, env_kwargs=env_kwargs)
         kwargs = {**_mpc_defaults(total_timesteps), **mpc_kwargs}
         return MPCAgent(
             "E2C",
@@ -153,7 +154,9 @@ def _make_agent(
         ), env
     name, _, suffix = algo.partition("-")
     on_state = suffix == "state"
-    env = make_vec_env(state_env_id if on_state else env_id, n_envs=1, seed=seed)
+    env = make_vec_env(
+        state_env_id if on_state else env_id, n_envs=1, seed=seed, env_kwargs=env_kwargs
+    )
     if on_state:
         policy, policy_kwargs = "MlpPolicy", None
     else:
@@ -194,6 +197,7 @@ def compare(
     n_eval_episodes: int = 5,
     mpc_kwargs: dict[str, Any] | None = None,
     sb3_kwargs: dict[str, dict[str, Any]] | None = None,
+    env_kwargs: dict[str, Any] | None = None,
     device: str = "auto",
     verbose: int = 0,
     progress_bar: bool = False,
@@ -211,6 +215,8 @@ def compare(
     :param mpc_kwargs: extra ``MPCAgent`` arguments (e.g. ``dict(beta=0.5, planner="mppi")``);
         by default ``learning_starts`` and ``train_freq`` are scaled to the budget
     :param sb3_kwargs: extra arguments per SB3 agent, e.g. ``{"PPO": dict(n_steps=512)}``
+    :param env_kwargs: ``gym.make`` arguments of every env, pixel and state (e.g.
+        ``dict(max_episode_steps=100)``)
     :param device: torch device of every agent
     :param verbose: verbosity of every agent (1 prints SB3's logger tables)
     :param progress_bar: a progress bar per agent
@@ -255,14 +261,21 @@ def compare(
             device,
             dict(mpc_kwargs or {}),
             sb3_kwargs,
+            env_kwargs,
         )
         start = time.perf_counter()
+        # log_interval=1: every agent logs at every episode end (or PPO rollout), so curves overlay
         agent.learn(
-            total_timesteps=int(total_timesteps), tb_log_name=algo, progress_bar=progress_bar
+            total_timesteps=int(total_timesteps),
+            log_interval=1,
+            tb_log_name=algo,
+            progress_bar=progress_bar,
         )
         train_seconds = time.perf_counter() - start
         on_state = algo.endswith("-state")
-        eval_env = make_vec_env(state_env_id if on_state else env_id, n_envs=1)
+        eval_env = make_vec_env(
+            state_env_id if on_state else env_id, n_envs=1, env_kwargs=env_kwargs
+        )
         eval_env.seed(seed + 10_000)  # the same start states for every agent
         returns, _ = evaluate_policy(
             agent,

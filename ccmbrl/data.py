@@ -436,9 +436,11 @@ def _collect_uniform(
             nxt, r, term = step_states(base, states[lo:hi, k], actions[lo:hi, k])
             states[lo:hi, k + 1] = nxt
         reward[lo:hi], terminated[lo:hi] = r, term
-        imgs = pixel.render_frames(states[lo:hi].reshape(-1, d))
-        imgs = imgs.reshape(hi - lo, f + 1, *pixel.size)
-        obs[lo:hi], next_obs[lo:hi] = imgs[:, :f], imgs[:, 1:]
+        # Draw straight into the dataset: the history frames, then only the new next frame.
+        flat_obs = obs[lo:hi].reshape((hi - lo) * f, *pixel.size)
+        pixel.render_frames(states[lo:hi, :f].reshape(-1, d), out=flat_obs)
+        pixel.render_frames(states[lo:hi, f], out=next_obs[lo:hi, -1])
+        next_obs[lo:hi, :-1] = obs[lo:hi, 1:]
         bar.update(hi - lo)
     return dict(
         obs=obs,

@@ -694,11 +694,12 @@ def prediction_strip(
     fig, axes = plt.subplots(
         len(rows), len(columns), figsize=(1.6 * len(columns), 1.6 * len(rows)), squeeze=False
     )
-    cmaps = ["gray", "Reds", "Blues", "Greens", "Purples"]
+    # observations are dark objects on white: reversed maps keep the background white
+    cmaps = ["gray", "Reds_r", "Blues_r", "Greens_r", "Purples_r"]
     for c, (label, frames) in enumerate(columns.items()):
         for r, t in enumerate(rows):
             ax = axes[r][c]
-            ax.imshow(frames[t], cmap=cmaps[c % len(cmaps)] if c else "gray_r", vmin=0, vmax=1)
+            ax.imshow(frames[t], cmap=cmaps[c % len(cmaps)], vmin=0, vmax=1)
             ax.set_xticks([])
             ax.set_yticks([])
             if r == 0:
@@ -727,6 +728,7 @@ def save_figure(fig: Any, path: str | os.PathLike, dpi: int = 120) -> Path:
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=dpi)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files
         os.replace(tmp, path)
     finally:
         plt.close(fig)

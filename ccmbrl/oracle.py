@@ -1,4 +1,4 @@
-"""StateOracle: a world model whose latent is the true state and whose transition is the true physics.
+"""StateOracle: a world model whose latent is the true state and whose transition the true physics.
 
 It is the physical limit for control quality: a planner driving a :class:`StateOracle` shows what
 that planner can do with perfect dynamics, so a learned model can be judged against it.
@@ -56,7 +56,7 @@ class StateOracle(WorldModel):
     :meth:`transition` is Gymnasium's step written in torch (same equations, clipping and
     integrator), on model-space actions: Pendulum ``a ∈ [-1, 1]`` → torque ``u = max_torque · a``;
     CartPole a one-hot ``(left, right)`` → force ``force_mag · (right − left)``.
-    :meth:`linearize` is the base class's autograd Jacobian of :meth:`transition`, so iLQR runs on it.
+    :meth:`linearize` is the base class's autograd Jacobian of :meth:`transition` (iLQR runs on it).
 
     The oracle cannot see pixels: :meth:`encode` takes true states ``(..., d)`` (e.g.
     ``info["state"]`` or ``env.unwrapped.state``), and raises a clear error on images.
@@ -172,7 +172,7 @@ class StateOracle(WorldModel):
         return torch.distributions.Normal(loc, torch.full_like(loc, 1e-6))
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
-        """Not available: the oracle has no pixels (render states with ``ccmbrl.envs.render_states``).
+        """Not available: the oracle has no pixels (render with ``ccmbrl.envs.render_states``).
 
         :param z: latents
         :raises TypeError: always
@@ -233,3 +233,36 @@ class StateOracle(WorldModel):
         """JSON-serialisable constructor arguments (physics constants other than dt are the defaults
         of ``base_id`` unless the oracle was built from an env)."""
         return {"base_id": self.base_id, "dt": self.dt, "obs_shape": list(self.obs_shape)}
+
+
+# -- task facts: goals and horizons --------------------------------------------------------------
+def goal_state_for(base_id: str) -> np.ndarray:
+    """The regulation goal of a known task as a true state (float64).
+
+    Pendulum ``(θ, θ̇) = (0, 0)``: upright at rest. CartPole ``(x, ẋ, θ, θ̇) = 0``: centred upright.
+
+    :param base_id: Gymnasium id of the base env, e.g. ``"Pendulum-v1"``
+    :return: the goal state
+    """
+    return np.zeros(2 if _family(base_id) == "Pendulum" else 4, dtype=np.float64)
+
+
+def default_horizon(base_id: str, dt: float | None = None) -> int:
+    """A planning horizon that can solve the task: it must look about one second ahead.
+
+    Pendulum: ``ceil(1.0 / dt)`` steps (20 at Gymnasium's dt = 0.05, 10 at the paper's dt = 0.1),
+    because with perfect dynamics a 0.5 s look-ahead never swings the pendulum up (see
+    docs/planners.md). CartPole: 10 steps (0.2 s at τ = 0.02), enough to balance the pole.
+
+    :param base_id: Gymnasium id of the base env
+    :param dt: the env's time step in seconds (default: Gymnasium's)
+    :return: horizon in steps
+    """
+    family = _family(base_id)
+    if family == "CartPole":
+        return 10
+    if dt is None:
+        dt = 0.05
+    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt={dt!r} must be a positive number of seconds, e.g. 0.05")
+    return max(1, math.ceil(1.0 / dt - 1e-9))

@@ -1,4 +1,4 @@
-"""Model-predictive control in a world model's latent space: one planner interface, batched in torch.
+"""Model-predictive control in a world model's latent space: one planner interface, batched.
 
 Every planner optimises a sequence of ``horizon`` model-space actions (Box scaled to [-1, 1],
 Discrete one-hot) through ``model.transition`` against a cost, and returns the first action of the
@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from ccmbrl.models.base import WorldModel, from_model_action, space_action_dim
-from ccmbrl.oracle import StateOracle, _family
+from ccmbrl.oracle import StateOracle, default_horizon, goal_state_for
 
 __all__ = [
     "CEM",
@@ -37,42 +37,16 @@ __all__ = [
 CostFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
-# -- goals and horizons -----------------------------------------------------------------------------
-def goal_state_for(base_id: str) -> np.ndarray:
-    """The regulation goal of a known task as a true state (float64).
-
-    Pendulum ``(θ, θ̇) = (0, 0)``: upright at rest. CartPole ``(x, ẋ, θ, θ̇) = 0``: centred upright.
-
-    :param base_id: Gymnasium id of the base env, e.g. ``"Pendulum-v1"``
-    :return: the goal state
-    """
-    return np.zeros(2 if _family(base_id) == "Pendulum" else 4, dtype=np.float64)
+# -- cost -----------------------------------------------------------------------------------------
+def _tensor(value: Any) -> torch.Tensor:
+    """float32 tensor of numbers, arrays or tensors (kept on their device, detached)."""
+    if torch.is_tensor(value):
+        return value.detach().to(torch.float32)
+    return torch.as_tensor(np.asarray(value, dtype=np.float32))
 
 
-def default_horizon(base_id: str, dt: float | None = None) -> int:
-    """A planning horizon that can solve the task: it must look about one second ahead.
-
-    Pendulum: ``ceil(1.0 / dt)`` steps (20 at Gymnasium's dt = 0.05, 10 at the paper's dt = 0.1),
-    because with perfect dynamics a 0.5 s look-ahead never swings the pendulum up (see
-    docs/planners.md). CartPole: 10 steps (0.2 s at τ = 0.02), enough to balance the pole.
-
-    :param base_id: Gymnasium id of the base env
-    :param dt: the env's time step in seconds (default: Gymnasium's)
-    :return: horizon in steps
-    """
-    family = _family(base_id)
-    if family == "CartPole":
-        return 10
-    if dt is None:
-        dt = 0.05
-    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt={dt!r} must be a positive number of seconds, e.g. 0.05")
-    return max(1, math.ceil(1.0 / dt - 1e-9))
-
-
-# -- cost -------------------------------------------------------------------------------------------
 def _weight(value: Any, name: str) -> torch.Tensor:
-    w = torch.as_tensor(np.asarray(value, dtype=np.float32))
+    w = _tensor(value)
     if w.dim() > 2 or not torch.isfinite(w).all():
         raise ValueError(
             f"{name}={value!r} must be a finite scalar, vector (diagonal) or square matrix"
@@ -106,8 +80,9 @@ def _as_matrix(w: torch.Tensor, size: int) -> torch.Tensor:
 class QuadraticCost(nn.Module):
     """``Σ_k (z_k − z_g)ᵀ Q (z_k − z_g) + a_kᵀ R a_k`` over a planned sequence, in model space.
 
-    ``z_k`` are the predicted latents after each action (``z_1 … z_H``) and ``a_k`` the model-space
-    actions (``a_0 … a_{H-1}``). A module, so it moves with ``.to(device)`` and saves in a state dict.
+    ``z_k`` are the predicted latents after each action (``z_1 … z_H``) and ``a_k`` the
+    model-space actions (``a_0 … a_{H-1}``). A module, so it moves with ``.to(device)`` and is
+    saved in a state dict.
 
     :param goal_latent: goal ``(n,)``, or one goal per batch row ``(B, n)``
     :param Q: state weight: scalar, diagonal ``(n,)`` or matrix ``(n, n)``
@@ -116,7 +91,7 @@ class QuadraticCost(nn.Module):
 
     def __init__(self, goal_latent: Any, Q: Any = 1.0, R: Any = 0.01) -> None:
         super().__init__()
-        goal = torch.as_tensor(np.asarray(goal_latent, dtype=np.float32))
+        goal = _tensor(goal_latent)
         if goal.dim() not in (1, 2) or not torch.isfinite(goal).all():
             raise ValueError(
                 f"goal_latent of shape {tuple(goal.shape)} must be a finite (n,) or (B, n) "
@@ -408,6 +383,9 @@ class CEM(Planner):
     :param seed: generator seed
     :param init_std: initial standard deviation (Box, model space [-1, 1])
     :param min_std: floor of the standard deviation, keeps exploring after convergence
+    :param uniform_mix: Discrete only: weight of the uniform distribution mixed into the
+        warm-started categorical at each call (the counterpart of restarting the Box std at
+        ``init_std``; without it a collapsed distribution never explores again)
     """
 
     def __init__(
@@ -422,6 +400,7 @@ class CEM(Planner):
         seed: int | None = None,
         init_std: float = 1.0,
         min_std: float = 0.05,
+        uniform_mix: float = 0.5,
     ) -> None:
         super().__init__(horizon=horizon, seed=seed, warm_start=warm_start)
         self.num_samples = _check_int(num_samples, "num_samples", low=2)
@@ -434,12 +413,13 @@ class CEM(Planner):
         self.momentum = _check_float(momentum, "momentum", 0.0, 1.0)
         self.init_std = _check_float(init_std, "init_std", 1e-6)
         self.min_std = _check_float(min_std, "min_std", 0.0)
+        self.uniform_mix = _check_float(uniform_mix, "uniform_mix", 0.0, 1.0)
 
     def _optimise(self, model, z, cost, init, kind):
         B, H, m = init.shape
         g = self._gen(z.device)
         S, E, mom = self.num_samples, self.num_elites, self.momentum
-        mean = init
+        mean = init if kind == "box" else (1.0 - self.uniform_mix) * init + self.uniform_mix / m
         std = torch.full_like(mean, self.init_std)
         for _ in range(self.iterations):
             if kind == "box":
@@ -480,12 +460,12 @@ class MPPI(Planner):
     def __init__(
         self,
         num_samples: int = 500,
-        temperature: float = 1.0,
-        noise_std: float = 0.5,
+        temperature: float = 0.1,
+        noise_std: float = 0.8,
         *,
         horizon: int = 10,
         seed: int | None = None,
-        iterations: int = 1,
+        iterations: int = 3,
         warm_start: bool = True,
     ) -> None:
         super().__init__(horizon=horizon, seed=seed, warm_start=warm_start)
@@ -567,17 +547,6 @@ class ILQR(Planner):
         return super().plan(model, z, cost, action_space)
 
     @staticmethod
-    def _rollout(model, z, a):
-        """Latents ``(B, L, H, n)`` after each of the actions ``a`` ``(B, L, H, m)``."""
-        B, L, H, m = a.shape
-        zt = z.reshape(B * L, -1) if z.dim() == 3 else z.repeat_interleave(L, 0)
-        out = []
-        for k in range(H):
-            zt = model.transition(zt, a[:, :, k].reshape(B * L, m))
-            out.append(zt.view(B, L, -1))
-        return torch.stack(out, 2)
-
-    @staticmethod
     def _quadratize(cost, zs, us):
         if hasattr(cost, "quadratize"):
             return cost.quadratize(zs, us)
@@ -595,7 +564,11 @@ class ILQR(Planner):
     def _optimise(self, model, z, cost, init, kind):
         B, H, m = init.shape
         u = init.clamp(-1.0, 1.0)
-        zs = self._rollout(model, z[:, None], u[:, None])[:, 0]  # z_1 … z_H
+        zt, zs = z, []
+        for k in range(H):
+            zt = model.transition(zt, u[:, k])
+            zs.append(zt)
+        zs = torch.stack(zs, 1)  # z_1 … z_H
         J = cost(zs[:, None], u[:, None])[:, 0]
         mu = torch.full((B,), self.reg, device=z.device)
         alphas = torch.tensor(self.step_sizes, device=z.device)
@@ -607,27 +580,35 @@ class ILQR(Planner):
             lz, lzz, lu, luu = self._quadratize(cost, zs, u)
             lzz = lzz.expand(B, H, *lzz.shape[-2:])
             luu = luu.expand(B, H, m, m)
-            Vx, Vxx = lz[:, -1], lzz[:, -1]
+            # Riccati recursion in the joint (z, a) form: Q = Fᵀ V F + l, with F = [A B].
+            n = z.shape[1]
+            F = torch.cat([A, Bm], -1)
+            FT = F.transpose(-1, -2)
+            lbig = torch.zeros(B, H, n + m, n + m, device=z.device)
+            lbig[:, :, n:, n:] = luu
+            eye_n = torch.eye(n, device=z.device).expand(B, n, n)
+            zeros_n = torch.zeros(B, n, 1, device=z.device)
+            Vx, Vxx = lz[:, -1, :, None], lzz[:, -1]
             gains, ffs = [None] * H, [None] * H
             for k in reversed(range(H)):
-                Ak, Bk, BkT = A[:, k], Bm[:, k], Bm[:, k].transpose(1, 2)
-                Qx = (Ak.transpose(1, 2) @ Vx[..., None])[..., 0]
-                Qu = lu[:, k] + (BkT @ Vx[..., None])[..., 0]
-                Qxx = Ak.transpose(1, 2) @ Vxx @ Ak
-                Quu = luu[:, k] + BkT @ Vxx @ Bk
-                Qux = BkT @ Vxx @ Ak
-                sol = torch.linalg.solve(
-                    Quu + mu[:, None, None] * eye, -torch.cat([Qu[..., None], Qux], -1)
-                )
-                kff, K = sol[..., 0], sol[..., 1:]
-                KT = K.transpose(1, 2)
-                Vx = Qx + (KT @ (Quu @ kff[..., None] + Qu[..., None]))[..., 0]
-                Vx = Vx + (Qux.transpose(1, 2) @ kff[..., None])[..., 0]
-                Vxx = Qxx + KT @ Quu @ K + KT @ Qux + Qux.transpose(1, 2) @ K
+                qv = FT[:, k] @ Vx
+                qv = torch.cat([qv[:, :n], qv[:, n:] + lu[:, k, :, None]], 1)
+                Qbig = FT[:, k] @ Vxx @ F[:, k] + lbig[:, k]
+                Quu, Qux = Qbig[:, n:, n:], Qbig[:, n:, :n]
+                rhs = -torch.cat([qv[:, n:], Qux], -1)
+                if m == 1:  # a scalar division is ~10x cheaper than a batched solve
+                    sol = rhs / (Quu + mu[:, None, None])
+                else:
+                    sol = torch.linalg.solve(Quu + mu[:, None, None] * eye, rhs)
+                kff, K = sol[..., :1], sol[..., 1:]
+                # V(z) = Q(z, K z + k): with M = [I; K], g = [0; k]
+                M, g = torch.cat([eye_n, K], 1), torch.cat([zeros_n, kff], 1)
+                MT = M.transpose(1, 2)
+                Vxx, Vx = MT @ Qbig @ M, MT @ (Qbig @ g + qv)
                 Vxx = 0.5 * (Vxx + Vxx.transpose(1, 2))
                 if k > 0:  # the state cost of z_k, charged where the previous action led
-                    Vx, Vxx = Vx + lz[:, k - 1], Vxx + lzz[:, k - 1]
-                gains[k], ffs[k] = K, kff
+                    Vx, Vxx = Vx + lz[:, k - 1, :, None], Vxx + lzz[:, k - 1]
+                gains[k], ffs[k] = K, kff[..., 0]
             # Batched line search: every step size is one candidate row.
             L = alphas.shape[0]
             zt = z[:, None].expand(B, L, -1)
@@ -651,6 +632,7 @@ class ILQR(Planner):
         return u
 
 
+#: Planner classes by :func:`make_planner` name.
 PLANNERS: dict[str, type[Planner]] = {
     "random": RandomShooting,
     "cem": CEM,

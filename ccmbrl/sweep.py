@@ -342,6 +342,7 @@ def _atomic_write(path: Path, text: str) -> Path:
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; results are meant to be shared
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -656,7 +657,7 @@ def plot_beta_sweep(summary: Sequence[dict], path: str | os.PathLike, title: str
     ax.plot(b, rel, "o-", color="tab:red", label="MPC cost change (%)")
     ax.fill_between(b, rel - rel_ci, rel + rel_ci, color="tab:red", alpha=0.2)
     ax.axhline(0.0, color="gray", lw=0.8)
-    ax.set_xscale("symlog", linthresh=max(1e-4, min([x for x in b if x > 0], default=1e-3)))
+    ax.set_xscale("symlog", linthresh=max(1e-5, min([x for x in b if x > 0], default=1e-2) / 2))
     ax.set_xlabel("β")
     ax.set_ylabel("MPC cost change vs β = 0 (%)", color="tab:red")
     ax2 = ax.twinx()

@@ -18,6 +18,14 @@ from gymnasium.envs.classic_control.pendulum import PendulumEnv, angle_normalize
 BatchedStep = Callable[[Any, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 
+def _scalar_square(a: np.ndarray) -> np.ndarray:
+    """``x ** 2`` as NumPy scalars compute it (``pow``), which can differ from the array ``x * x``
+    by an ulp: element by element, so rewards match the scalar ``step`` bit for bit."""
+    if a.dtype == np.float64:
+        return np.array([v**2 for v in a.tolist()], dtype=np.float64)  # float ** 2 is C pow()
+    return np.array([v**2 for v in a], dtype=a.dtype)
+
+
 def _pendulum_step(
     env: PendulumEnv, states: np.ndarray, actions: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -25,7 +33,8 @@ def _pendulum_step(
     th, thdot = states[:, 0], states[:, 1]
     g, m, l, dt = env.g, env.m, env.l, env.dt  # noqa: E741  (Gymnasium's names)
     u = np.clip(actions, -env.max_torque, env.max_torque)[:, 0]
-    costs = angle_normalize(th) ** 2 + 0.1 * thdot**2 + 0.001 * (u**2)
+    sq = _scalar_square
+    costs = sq(angle_normalize(th)) + 0.1 * sq(thdot) + 0.001 * sq(u)
     newthdot = thdot + (3 * g / (2 * l) * np.sin(th) + 3.0 / (m * l**2) * u) * dt
     newthdot = np.clip(newthdot, -env.max_speed, env.max_speed)
     newth = th + newthdot * dt

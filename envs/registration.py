@@ -41,7 +41,10 @@ def make_pixel_env(
     """
     if renderer is None and render_mode is None:
         render_mode = "rgb_array"  # the frames come from the base env's own render()
-    spec = dataclasses.replace(gym.spec(base_env_id), max_episode_steps=None)
+    # The outer gym.make adds the time limit, order enforcing and env checker once, outside.
+    spec = dataclasses.replace(
+        gym.spec(base_env_id), max_episode_steps=None, order_enforce=False, disable_env_checker=True
+    )
     base = gym.make(spec, render_mode=render_mode, **kwargs)
     if dt is not None:
         attr = DT_ATTRIBUTES.get(base_env_id)

@@ -2,16 +2,26 @@
 
 Each renderer reproduces the geometry of Gymnasium's own pygame picture (same screen layout,
 same grey levels after Gymnasium's ``GrayscaleObservation``), mapped onto the target size the way
-``ResizeObservation`` would squash the full-size frame, but it draws only the small target image:
-static parts (tracks, hills, flags) are rendered once per size at full resolution and area-resized,
-moving parts are drawn anti-aliased with sub-pixel precision. No control arrow is drawn for
-Pendulum (it depends on the last action, not on the state).
+``ResizeObservation`` squashes the full-size frame, but it draws only the small image: fixed parts
+(tracks, hills, flags) are rendered once per size at full resolution and area-resized; moving
+parts are filled as polygons at ``supersample``× the target size with sub-pixel precision and
+area-averaged down, which anti-aliases them. No torque arrow is drawn for Pendulum (it shows the
+last action, not the state).
+
+A scene is described once, by :meth:`Renderer._parts`: polygons in Gymnasium's screen units, each
+rotated by an angle and moved by an offset that depend on the state. The same description serves
+a whole batch (NumPy over states) and a single state (plain floats, far fewer NumPy calls, which
+keeps a pixel-env step cheap); both paths do the same floating-point operations in the same order,
+so they draw identical images.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable, Sequence
+from types import SimpleNamespace
+from typing import Any
 
 import cv2
 import numpy as np
@@ -19,6 +29,9 @@ import numpy as np
 # Fixed-point sub-pixel precision of the cv2 drawing calls (coordinates carry 4 fractional bits).
 _SHIFT = 4
 _ONE = 1 << _SHIFT
+_LINE = cv2.LINE_8  # moving parts are supersampled, so plain fills are anti-aliased by the resize
+_ARC = 6  # segments per half circle of a rounded rod end
+_DISC = 8  # vertices of a disc (joints, wheels, axles are a few pixels wide at most)
 
 # Grey levels of Gymnasium's colours after GrayscaleObservation (0.2125 R + 0.7154 G + 0.0721 B).
 _WHITE = 255
@@ -30,6 +43,12 @@ _LINK = 160  # (0, 204, 204)
 _JOINT = 189  # (204, 204, 0)
 _WHEEL = 128  # (128, 128, 128)
 _FLAG = 189  # (204, 204, 0)
+
+# Math for one state given as floats. cos/sin go through NumPy so they round exactly like the
+# batched path (NumPy's SIMD cos/sin may differ from libm's in the last bit).
+_SCALAR = SimpleNamespace(
+    cos=lambda v: float(np.cos(v)), sin=lambda v: float(np.sin(v)), trunc=math.trunc
+)
 
 
 def _check_size(size: Sequence[int]) -> tuple[int, int]:
@@ -49,33 +68,29 @@ class _Canvas:
     def __init__(self, native: tuple[int, int], size: tuple[int, int]) -> None:
         self.native_w, self.native_h = native
         self.h, self.w = size
-        self.sx = self.w / self.native_w
-        self.sy = self.h / self.native_h
+        sx, sy = self.w / self.native_w, self.h / self.native_h
+        # u = X * ax + bx, v = Y * ay + by in fixed point (pixel centres at integers)
+        self.ax, self.bx = sx * _ONE, -0.5 * _ONE
+        self.ay, self.by = -sy * _ONE, (self.native_h * sy - 0.5) * _ONE
+        self.placed: dict[tuple, np.ndarray] = {}  # cache of unrotated parts at fixed places
 
     def points(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Fixed-point cv2 coordinates of screen points (any leading shape, last two: x, y)."""
         x, y = np.broadcast_arrays(np.asarray(x, np.float64), np.asarray(y, np.float64))
-        u = x * self.sx - 0.5
-        v = (self.native_h - y) * self.sy - 0.5
-        return np.rint(np.stack([u, v], axis=-1) * _ONE).astype(np.int32)
+        out = np.empty((*x.shape, 2), dtype=np.int32)
+        out[..., 0] = np.rint(x * self.ax + self.bx)
+        out[..., 1] = np.rint(y * self.ay + self.by)
+        return out
 
 
-_LINE = cv2.LINE_8  # moving parts are supersampled, so plain fills are anti-aliased by the resize
-_ARC = 8  # vertices per half circle of a disc or a rounded rod end
+@functools.lru_cache(maxsize=64)
+def _disc(r: float) -> np.ndarray:
+    """A circle of radius ``r`` around (0, 0) as a local (_DISC, 2) polygon."""
+    phi = np.linspace(0.0, 2 * np.pi, _DISC, endpoint=False)
+    return np.stack([r * np.cos(phi), r * np.sin(phi)], axis=1)
 
 
-def _fill(img: np.ndarray, poly: np.ndarray, color: int) -> None:
-    """Fill one convex polygon given as a fixed-point int32 (K, 2) array."""
-    cv2.fillConvexPoly(img, poly, color, _LINE, _SHIFT)
-
-
-def _disc(cx: np.ndarray, cy: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
-    """A circle of radius ``r`` around per-state centres as a (N, 2·_ARC) polygon (screen units)."""
-    phi = np.linspace(0.0, 2 * np.pi, 2 * _ARC, endpoint=False)
-    cx, cy = np.broadcast_arrays(np.atleast_1d(cx), np.atleast_1d(cy))
-    return cx[:, None] + r * np.cos(phi), cy[:, None] + r * np.sin(phi)
-
-
+@functools.lru_cache(maxsize=64)
 def _capsule(length: float, half_width: float) -> np.ndarray:
     """A rod from (0, 0) to (length, 0) with round ends, as a local (2·_ARC + 2, 2) polygon."""
     tip = np.linspace(-np.pi / 2, np.pi / 2, _ARC + 1)
@@ -85,28 +100,63 @@ def _capsule(length: float, half_width: float) -> np.ndarray:
     return np.stack([x, y], axis=1)
 
 
+@functools.lru_cache(maxsize=64)
 def _rect(l: float, r: float, t: float, b: float) -> np.ndarray:  # noqa: E741  (Gymnasium names)
-    """Corners of Gymnasium's ``(l, b), (l, t), (r, t), (r, b)`` rectangle, shape (4, 2)."""
+    """Gymnasium's ``(l, b), (l, t), (r, t), (r, b)`` rectangle as a local (4, 2) polygon."""
     return np.array([(l, b), (l, t), (r, t), (r, b)], dtype=np.float64)
 
 
-def _rotate(corners: np.ndarray, angle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotate (K, 2) local corners by per-state angles (N,) like ``Vector2.rotate_rad``."""
-    c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
-    x = c * corners[None, :, 0] - s * corners[None, :, 1]
-    y = s * corners[None, :, 0] + c * corners[None, :, 1]
-    return x, y
+# A moving part: (local polygon (K, 2), angle or None, x offset, y offset, grey level); angle and
+# offsets are (N,) arrays in the batched path and floats in the single-state path.
+Part = tuple[np.ndarray, Any, Any, Any, int]
+
+
+def _place_batch(cv: _Canvas, part: Part, n: int) -> np.ndarray:
+    """Fixed-point vertices (N, K, 2) of a part for a batch of states."""
+    local, angle, tx, ty, _ = part
+    lx, ly = local[None, :, 0], local[None, :, 1]
+    tx = np.broadcast_to(np.asarray(tx, np.float64), (n,))[:, None]
+    ty = np.broadcast_to(np.asarray(ty, np.float64), (n,))[:, None]
+    if angle is None:
+        x, y = lx + tx, ly + ty
+    else:
+        c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
+        x, y = c * lx - s * ly + tx, s * lx + c * ly + ty
+    out = np.empty((n, local.shape[0], 2), dtype=np.int32)
+    out[..., 0] = np.rint(x * cv.ax + cv.bx)
+    out[..., 1] = np.rint(y * cv.ay + cv.by)
+    return out
+
+
+def _place_one(cv: _Canvas, part: Part) -> np.ndarray:
+    """Fixed-point vertices (K, 2) of a part for one state (same operations as the batch)."""
+    local, angle, tx, ty, _ = part
+    ax, bx, ay, by = cv.ax, cv.bx, cv.ay, cv.by
+    pts = []
+    if angle is None:
+        # Parts at whole-pixel screen places (axles, joints, wheels) recur: place each once.
+        key = (id(local), tx, ty) if float(tx).is_integer() and float(ty).is_integer() else None
+        if key in cv.placed:
+            return cv.placed[key]
+        for lx, ly in local.tolist():
+            pts.append((round((lx + tx) * ax + bx), round((ly + ty) * ay + by)))
+        if key is not None and len(cv.placed) < 4096:
+            cv.placed[key] = np.array(pts, dtype=np.int32)
+            return cv.placed[key]
+    else:
+        c, s = _SCALAR.cos(angle), _SCALAR.sin(angle)
+        for lx, ly in local.tolist():
+            x, y = c * lx - s * ly + tx, s * lx + c * ly + ty
+            pts.append((round(x * ax + bx), round(y * ay + by)))
+    return np.array(pts, dtype=np.int32)
 
 
 class Renderer:
     """Base class: ``renderer(state, size) -> uint8 (H, W)`` and a batched :meth:`render_batch`.
 
-    Moving parts are filled at ``supersample``× the target size and area-averaged down (one
-    ``cv2.resize`` over a whole stacked chunk), which anti-aliases them like Gymnasium's own
-    full-size-then-resize picture. Subclasses set ``native`` (Gymnasium's screen ``(width,
-    height)``) and ``state_dim``, implement :meth:`_draw` (the moving parts of a batch of states),
-    and optionally :meth:`_draw_static` (fixed parts under them) and :meth:`_draw_overlay` (fixed
-    parts Gymnasium draws on top of them); fixed parts are drawn once per size at full resolution.
+    Subclasses set ``native`` (Gymnasium's screen ``(width, height)``) and ``state_dim``,
+    implement :meth:`_parts` (the moving polygons, drawn in order), and optionally
+    :meth:`_draw_static` (the fixed parts under them).
 
     :param supersample: drawing resolution factor for the moving parts (1 = draw at target size)
     """
@@ -120,6 +170,10 @@ class Renderer:
             raise ValueError(f"supersample={supersample!r} must be >= 1: pass e.g. supersample=2")
         self.supersample = int(supersample)
 
+    def _parts(self, cols: Sequence[Any], xp: Any) -> list[Part]:
+        """The moving polygons for state columns ``cols`` (arrays with ``xp=np``, or floats)."""
+        raise NotImplementedError
+
     def __call__(self, state: np.ndarray, size: Sequence[int]) -> np.ndarray:
         """Render one state.
 
@@ -127,13 +181,26 @@ class Renderer:
         :param size: output ``(H, W)``
         :return: uint8 grayscale image ``(H, W)``
         """
-        return self.render_batch(np.asarray(state, dtype=np.float64)[None], size)[0]
+        cols = np.asarray(state, dtype=np.float64).ravel().tolist()
+        if len(cols) != self.state_dim:
+            raise ValueError(
+                f"{type(self).__name__} needs a state of {self.state_dim} numbers, got {state!r}"
+            )
+        h, w = _check_size(size)
+        cv, background = self._context(h, w, self.supersample)
+        canvas = background.copy()
+        for part in self._parts(cols, _SCALAR):
+            cv2.fillConvexPoly(canvas, _place_one(cv, part), part[4], _LINE, _SHIFT)
+        return self._finish(canvas[None], h, w)[0]
 
-    def render_batch(self, states: np.ndarray, size: Sequence[int]) -> np.ndarray:
+    def render_batch(
+        self, states: np.ndarray, size: Sequence[int], out: np.ndarray | None = None
+    ) -> np.ndarray:
         """Render many states at once.
 
         :param states: true states, shape ``(N, state_dim)``
         :param size: output ``(H, W)``
+        :param out: optional uint8 ``(N, H, W)`` array to draw into (e.g. a slice of a dataset)
         :return: uint8 grayscale images ``(N, H, W)``
         """
         states = np.asarray(states, dtype=np.float64)
@@ -144,55 +211,67 @@ class Renderer:
             )
         h, w = _check_size(size)
         k = self.supersample
-        cv = _Canvas(self.native, (k * h, k * w))
-        background = self._layer(k * h, k * w, "static")
-        alpha, value = self._overlay(h, w)
-        out = np.empty((len(states), h, w), dtype=np.uint8)
+        cv, background = self._context(h, w, k)
+        if out is None:
+            out = np.empty((len(states), h, w), dtype=np.uint8)
+        elif out.shape != (len(states), h, w) or out.dtype != np.uint8:
+            raise ValueError(
+                f"out has shape {out.shape} {out.dtype}; need ({len(states)}, {h}, {w}) uint8"
+            )
         for start in range(0, len(states), self._chunk):
             chunk = states[start : start + self._chunk]
             canvas = np.empty((len(chunk), k * h, k * w), dtype=np.uint8)
             canvas[:] = background
-            self._draw(canvas, chunk, cv)
-            if k == 1:
-                small = canvas
-            else:  # one area-resize of the stacked chunk: factor k is exact, so images never mix
-                stacked = canvas.reshape(len(chunk) * k * h, k * w)
-                small = cv2.resize(stacked, (w, len(chunk) * h), interpolation=cv2.INTER_AREA)
-                small = small.reshape(len(chunk), h, w)
-            out[start : start + len(chunk)] = small
-        if alpha is not None:  # blend only the few pixels the fixed foreground touches
-            rows, cols, a = alpha
-            covered = out[:, rows, cols].astype(np.float32)
-            out[:, rows, cols] = (covered * (1.0 - a) + value * a + 0.5).astype(np.uint8)
+            parts = self._parts(list(chunk.T), np)
+            # Trailing parts at a fixed place (the pendulum's axle) are stamped on the whole chunk
+            # at once; they set the same pixels a per-image fill would.
+            stamps = []
+            while parts and parts[-1][1] is None and all(np.ndim(v) == 0 for v in parts[-1][2:4]):
+                stamps.insert(0, parts.pop())
+            placed = [(_place_batch(cv, p, len(chunk)), p[4]) for p in parts]
+            if len(placed) == 1:
+                (pts, color), fill = placed[0], cv2.fillConvexPoly
+                for img, poly in zip(canvas, pts):
+                    fill(img, poly, color, _LINE, _SHIFT)
+            else:
+                for i, img in enumerate(canvas):
+                    for pts, color in placed:
+                        cv2.fillConvexPoly(img, pts[i], color, _LINE, _SHIFT)
+            for part in stamps:
+                mask = np.zeros(canvas.shape[1:], dtype=np.uint8)
+                cv2.fillConvexPoly(mask, _place_one(cv, part), 1, _LINE, _SHIFT)
+                canvas[:, mask.astype(bool)] = part[4]
+            out[start : start + len(chunk)] = self._finish(canvas, h, w)
         return out
 
+    def _finish(self, canvas: np.ndarray, h: int, w: int) -> np.ndarray:
+        """Area-resize a stacked (n, kH, kW) canvas to (n, H, W)."""
+        n, k = len(canvas), self.supersample
+        if k == 1:
+            small = canvas
+        else:  # one resize of the stacked chunk: the factor k is exact, so images never mix
+            stacked = canvas.reshape(n * k * h, k * w)
+            small = cv2.resize(stacked, (w, n * h), interpolation=cv2.INTER_AREA)
+            small = small.reshape(n, h, w)
+        return small
+
     @functools.lru_cache(maxsize=32)  # noqa: B019  (a handful of sizes per renderer instance)
-    def _layer(self, h: int, w: int, which: str) -> np.ndarray:
-        """A fixed layer at full resolution, area-resized to ``(h, w)``."""
+    def _context(self, h: int, w: int, k: int) -> tuple[_Canvas, np.ndarray]:
+        """Per-size drawing context: canvas transform and supersampled background."""
+        return _Canvas(self.native, (k * h, k * w)), self._background(k * h, k * w)
+
+    @functools.lru_cache(maxsize=32)  # noqa: B019
+    def _background(self, h: int, w: int) -> np.ndarray:
+        """The fixed parts drawn at full resolution, area-resized to ``(h, w)``."""
         full = np.full((self.native[1], self.native[0]), _WHITE, dtype=np.uint8)
         native_canvas = _Canvas(self.native, (self.native[1], self.native[0]))
-        (self._draw_static if which == "static" else self._draw_overlay)(full, native_canvas)
+        self._draw_static(full, native_canvas)
         if (h, w) == full.shape:
             return full
         return cv2.resize(full, (w, h), interpolation=cv2.INTER_AREA)
 
-    @functools.lru_cache(maxsize=32)  # noqa: B019
-    def _overlay(self, h: int, w: int) -> tuple[tuple | None, float]:
-        """Pixels ``(rows, cols, alpha)`` the fixed foreground covers, and its grey level."""
-        layer = self._layer(h, w, "overlay")
-        rows, cols = np.nonzero(layer < _WHITE)
-        if len(rows) == 0:
-            return None, 0.0
-        return (rows, cols, (_WHITE - layer[rows, cols].astype(np.float32)) / _WHITE), float(_BLACK)
-
     def _draw_static(self, img: np.ndarray, cv: _Canvas) -> None:
         """Draw the fixed parts under the moving ones (default: nothing)."""
-
-    def _draw_overlay(self, img: np.ndarray, cv: _Canvas) -> None:
-        """Draw the fixed black parts over the moving ones (default: nothing)."""
-
-    def _draw(self, out: np.ndarray, states: np.ndarray, cv: _Canvas) -> None:
-        raise NotImplementedError
 
 
 class PendulumRenderer(Renderer):
@@ -201,17 +280,14 @@ class PendulumRenderer(Renderer):
     native = (500, 500)
     state_dim = 2
 
-    def _draw(self, out: np.ndarray, states: np.ndarray, cv: _Canvas) -> None:
-        scale, offset = 500 / 4.4, 500 // 2
-        # Gymnasium: a rod of length 1 and width 0.2 with round ends, rotated by θ + π/2
-        rx, ry = _rotate(_capsule(1.0 * scale, 0.1 * scale), states[:, 0] + np.pi / 2)
-        rods = cv.points(rx + offset, ry + offset)
-        for img, rod in zip(out, rods):
-            _fill(img, rod, _PENDULUM_ROD)
-
-    def _draw_overlay(self, img: np.ndarray, cv: _Canvas) -> None:
-        scale = 500 / 4.4  # the black axle, drawn over the rod
-        _fill(img, cv.points(*_disc(250.0, 250.0, int(0.05 * scale)))[0], _BLACK)
+    def _parts(self, cols: Sequence[Any], xp: Any) -> list[Part]:
+        scale = 500 / 4.4  # Gymnasium: rod of length 1, width 0.2, round ends, turned by θ + π/2
+        rod = _capsule(1.0 * scale, 0.1 * scale)
+        axle = _disc(float(int(0.05 * scale)))
+        return [
+            (rod, cols[0] + np.pi / 2, 250.0, 250.0, _PENDULUM_ROD),
+            (axle, None, 250.0, 250.0, _BLACK),
+        ]
 
 
 class CartPoleRenderer(Renderer):
@@ -232,24 +308,24 @@ class CartPoleRenderer(Renderer):
         self.pole_length = float(pole_length)
         self.x_threshold = float(x_threshold)
 
-    def _draw_overlay(self, img: np.ndarray, cv: _Canvas) -> None:
-        img[cv.native_h - 100] = _BLACK  # the track at carty = 100, drawn last by Gymnasium
+    def _draw_static(self, img: np.ndarray, cv: _Canvas) -> None:
+        # The track at carty = 100. Gymnasium draws it last, but only the (black) cart can cover
+        # it: the pole and axle never reach below y = 100.4, so drawing it first is the same.
+        img[cv.native_h - 100] = _BLACK
 
-    def _draw(self, out: np.ndarray, states: np.ndarray, cv: _Canvas) -> None:
+    def _parts(self, cols: Sequence[Any], xp: Any) -> list[Part]:
         scale = 600 / (2 * self.x_threshold)
         polelen, polewidth = scale * 2 * self.pole_length, 10.0
-        cartx = states[:, 0] * scale + 600 / 2.0
+        cartx = cols[0] * scale + 600 / 2.0
         carty, axleoffset = 100.0, 30.0 / 4.0
-        cart = _rect(-25, 25, 15, -15)
-        carts = cv.points(cart[None, :, 0] + cartx[:, None], cart[None, :, 1] + carty)
+        cart = _rect(-25.0, 25.0, 15.0, -15.0)
         pole = _rect(-polewidth / 2, polewidth / 2, polelen - polewidth / 2, -polewidth / 2)
-        px, py = _rotate(pole, -states[:, 2])
-        poles = cv.points(px + cartx[:, None], py + carty + axleoffset)
-        axles = cv.points(*_disc(np.trunc(cartx), np.trunc(carty + axleoffset), polewidth // 2))
-        for img, c, p, a in zip(out, carts, poles, axles):
-            _fill(img, c, _BLACK)
-            _fill(img, p, _POLE)
-            _fill(img, a, _AXLE)
+        axle = _disc(float(int(polewidth / 2)))
+        return [
+            (cart, None, cartx, carty, _BLACK),
+            (pole, -cols[2], cartx, carty + axleoffset, _POLE),
+            (axle, None, xp.trunc(cartx), float(int(carty + axleoffset)), _AXLE),
+        ]
 
 
 class AcrobotRenderer(Renderer):
@@ -263,24 +339,19 @@ class AcrobotRenderer(Renderer):
         y = int(round(cv.native_h - (1 * scale + 250)))  # the goal line, one link above the joint
         img[y, int(-2.2 * scale + 250) : int(2.2 * scale + 250) + 1] = _BLACK
 
-    def _draw(self, out: np.ndarray, states: np.ndarray, cv: _Canvas) -> None:
+    def _parts(self, cols: Sequence[Any], xp: Any) -> list[Part]:
         scale, offset = 500 / 4.4, 250.0
-        link = _rect(0, 1.0 * scale, 0.1 * scale, -0.1 * scale)
+        link = _rect(0.0, 1.0 * scale, 0.1 * scale, -0.1 * scale)
+        joint = _disc(float(int(0.1 * scale)))
         # Gymnasium's elbow: (L1 sin θ1, -L1 cos θ1) · scale (its p1 with x and y swapped)
-        ex = np.sin(states[:, 0]) * scale + offset
-        ey = -np.cos(states[:, 0]) * scale + offset
-        x1, y1 = _rotate(link, states[:, 0] - np.pi / 2)
-        x2, y2 = _rotate(link, states[:, 0] + states[:, 1] - np.pi / 2)
-        l1 = cv.points(x1 + offset, y1 + offset)
-        l2 = cv.points(x2 + ex[:, None], y2 + ey[:, None])
-        r = int(0.1 * scale)
-        j1 = cv.points(*_disc(offset, offset, r))[0]
-        j2 = cv.points(*_disc(np.trunc(ex), np.trunc(ey), r))
-        for img, a, b, e in zip(out, l1, l2, j2):
-            _fill(img, a, _LINK)
-            _fill(img, j1, _JOINT)
-            _fill(img, b, _LINK)
-            _fill(img, e, _JOINT)
+        ex = xp.sin(cols[0]) * scale + offset
+        ey = -xp.cos(cols[0]) * scale + offset
+        return [
+            (link, cols[0] - np.pi / 2, offset, offset, _LINK),
+            (joint, None, offset, offset, _JOINT),
+            (link, cols[0] + cols[1] - np.pi / 2, ex, ey, _LINK),
+            (joint, None, xp.trunc(ex), xp.trunc(ey), _JOINT),
+        ]
 
 
 class MountainCarRenderer(Renderer):
@@ -299,37 +370,31 @@ class MountainCarRenderer(Renderer):
         self.min_position, self.max_position = -1.2, 0.6
         self.scale = 600 / (self.max_position - self.min_position)
 
-    @staticmethod
-    def _height(x: np.ndarray | float) -> np.ndarray:
-        return np.sin(3 * np.asarray(x)) * 0.45 + 0.55
-
     def _draw_static(self, img: np.ndarray, cv: _Canvas) -> None:
         xs = np.linspace(self.min_position, self.max_position, 100)
-        pts = cv.points((xs - self.min_position) * self.scale, self._height(xs) * self.scale)
+        ys = np.sin(3 * xs) * 0.45 + 0.55
+        pts = cv.points((xs - self.min_position) * self.scale, ys * self.scale)
         cv2.polylines(img, [pts], False, _BLACK, 1, cv2.LINE_AA, _SHIFT)
         flagx = int((self.goal_position - self.min_position) * self.scale)
-        flagy1 = int(self._height(self.goal_position) * self.scale)
+        flagy1 = int((np.sin(3 * self.goal_position) * 0.45 + 0.55) * self.scale)
         flagy2 = flagy1 + 50
         img[cv.native_h - flagy2 : cv.native_h - flagy1 + 1, flagx] = _BLACK
         tri_x = np.array([flagx, flagx, flagx + 25], dtype=np.float64)
         tri_y = np.array([flagy2, flagy2 - 10, flagy2 - 5], dtype=np.float64)
         cv2.fillPoly(img, [cv.points(tri_x, tri_y)], _FLAG, cv2.LINE_AA, _SHIFT)
 
-    def _draw(self, out: np.ndarray, states: np.ndarray, cv: _Canvas) -> None:
-        pos = states[:, 0]
-        angle = np.cos(3 * pos)  # Gymnasium tilts the car by cos(3x) radians
+    def _parts(self, cols: Sequence[Any], xp: Any) -> list[Part]:
+        pos = cols[0]
+        angle = xp.cos(3 * pos)  # Gymnasium tilts the car by cos(3x) radians
         base_x = (pos - self.min_position) * self.scale
-        base_y = 10 + self._height(pos) * self.scale
-        cx, cy = _rotate(_rect(-20, 20, 20, 0), angle)
-        cars = cv.points(cx + base_x[:, None], cy + base_y[:, None])
-        wx, wy = _rotate(np.array([(10.0, 0.0), (-10.0, 0.0)]), angle)
-        r = int(20 / 2.5)
-        w1 = cv.points(*_disc(np.trunc(wx[:, 0] + base_x), np.trunc(wy[:, 0] + base_y), r))
-        w2 = cv.points(*_disc(np.trunc(wx[:, 1] + base_x), np.trunc(wy[:, 1] + base_y), r))
-        for img, c, a, b in zip(out, cars, w1, w2):
-            _fill(img, c, _BLACK)
-            _fill(img, a, _WHEEL)
-            _fill(img, b, _WHEEL)
+        base_y = 10 + (xp.sin(3 * pos) * 0.45 + 0.55) * self.scale
+        c, s = xp.cos(angle), xp.sin(angle)
+        wheel = _disc(float(int(20 / 2.5)))
+        parts = [(_rect(-20.0, 20.0, 20.0, 0.0), angle, base_x, base_y, _BLACK)]
+        for dx in (10.0, -10.0):  # wheel centres: (±10, 0) turned with the car, truncated
+            wx, wy = xp.trunc(c * dx + base_x), xp.trunc(s * dx + base_y)
+            parts.append((wheel, None, wx, wy, _WHEEL))
+        return parts
 
 
 #: Fast renderers keyed by Gymnasium base id; each is ``renderer(state, size) -> uint8 (H, W)``.
@@ -364,20 +429,25 @@ def get_renderer(renderer: str | Callable[..., np.ndarray]) -> Callable[..., np.
 
 
 def render_batch(
-    renderer: Callable[..., np.ndarray], states: np.ndarray, size: Sequence[int]
+    renderer: Callable[..., np.ndarray],
+    states: np.ndarray,
+    size: Sequence[int],
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
     """Render ``(N, d)`` states with any renderer, using its batched path when it has one.
 
     :param renderer: a renderer callable (a :class:`Renderer` renders the batch in one call)
     :param states: true states, shape ``(N, d)``
     :param size: output ``(H, W)``
+    :param out: optional uint8 ``(N, H, W)`` array to draw into
     :return: uint8 images ``(N, H, W)``
     """
     if isinstance(renderer, Renderer):
-        return renderer.render_batch(states, size)
+        return renderer.render_batch(states, size, out=out)
     h, w = _check_size(size)
     states = np.asarray(states, dtype=np.float64)
-    out = np.empty((len(states), h, w), dtype=np.uint8)
+    if out is None:
+        out = np.empty((len(states), h, w), dtype=np.uint8)
     for i, s in enumerate(states):
         out[i] = renderer(s, (h, w))
     return out

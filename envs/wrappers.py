@@ -54,7 +54,7 @@ class PixelObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self, size=self.size, frames=self.frames, renderer=renderer
         )
         #: Gymnasium id of the base env, read before an outer ``gym.make`` renames the spec
-        self.base_env_id: str | None = env.spec.id if env.spec is not None else None
+        self.base_env_id: str | None = spec.id if (spec := env.unwrapped.spec) is not None else None
         self.renderer = None if renderer is None else get_renderer(renderer)
         if self.renderer is None:
             if env.render_mode != "rgb_array":
@@ -79,27 +79,29 @@ class PixelObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         state = getattr(self.env.unwrapped, "state", None)
         return None if state is None else np.array(state, dtype=np.float64)
 
-    def _with_state(self, info: dict[str, Any]) -> dict[str, Any]:
-        state = self._true_state()
+    def _with_state(self, info: dict[str, Any], state: np.ndarray | None = None) -> dict[str, Any]:
+        state = self._true_state() if state is None else state
         if state is not None:
             info = dict(info)
             info["state"] = state
         return info
 
     # -- frames ----------------------------------------------------------------------------------
-    def render_frames(self, states: np.ndarray) -> np.ndarray:
+    def render_frames(self, states: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Images of the given true states, as this wrapper would draw them.
 
         :param states: true states, shape ``(N, d)``
+        :param out: optional uint8 ``(N, H, W)`` array to draw into
         :return: uint8 images ``(N, H, W)``
         """
         states = np.asarray(states, dtype=np.float64)
         if self.renderer is not None:
-            return render_batch(self.renderer, states, self.size)
+            return render_batch(self.renderer, states, self.size, out=out)
         # Gymnasium's own chain: put each state in the env, render, gray, resize; then restore.
         base = self.env.unwrapped
         saved = getattr(base, "state", None)
-        out = np.empty((len(states), *self.size), dtype=np.uint8)
+        if out is None:
+            out = np.empty((len(states), *self.size), dtype=np.uint8)
         try:
             for i, s in enumerate(states):
                 base.state = s.copy()
@@ -140,10 +142,11 @@ class PixelObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         :return: ``(obs, info)`` with ``info["state"]``
         """
         obs, info = self.env.reset(seed=seed, options=options)
+        state = self._true_state()
         if self.renderer is not None:
-            self._obs[:] = self.renderer(self._true_state(), self.size)
+            self._obs[:] = self.renderer(state, self.size)
             obs = self._obs.copy()
-        return obs, self._with_state(info)
+        return obs, self._with_state(info, state)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Step the env and push the new image onto the frame stack.
@@ -152,11 +155,12 @@ class PixelObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         :return: ``(obs, reward, terminated, truncated, info)`` with ``info["state"]``
         """
         obs, reward, terminated, truncated, info = self.env.step(action)
+        state = self._true_state()
         if self.renderer is not None:
             self._obs[:-1] = self._obs[1:]
-            self._obs[-1] = self.renderer(self._true_state(), self.size)
+            self._obs[-1] = self.renderer(state, self.size)
             obs = self._obs.copy()
-        return obs, reward, terminated, truncated, self._with_state(info)
+        return obs, reward, terminated, truncated, self._with_state(info, state)
 
 
 def find_pixel_wrapper(env: gym.Env) -> PixelObservation:

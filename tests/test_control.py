@@ -35,8 +35,12 @@ def test_against_numpy_on_random_systems(n, m, dtype):
         np.testing.assert_allclose(W_t.numpy(), W, **tol)
         sign, logdet = np.linalg.slogdet(W)
         assert sign > 0
-        got = log_det_gramian(torch.tensor(A[i], dtype=dtype), torch.tensor(B[i], dtype=dtype), eps=0)
-        np.testing.assert_allclose(got.item(), logdet, rtol=1e-3 if dtype == torch.float32 else 1e-8)
+        got = log_det_gramian(
+            torch.tensor(A[i], dtype=dtype), torch.tensor(B[i], dtype=dtype), eps=0
+        )
+        np.testing.assert_allclose(
+            got.item(), logdet, rtol=1e-3 if dtype == torch.float32 else 1e-8
+        )
         lam_min = np.linalg.eigvalsh(W)[0]
         got = log_min_eig_gramian(
             torch.tensor(A[i], dtype=dtype), torch.tensor(B[i], dtype=dtype), eps=0

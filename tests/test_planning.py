@@ -34,6 +34,15 @@ def small(name, **kw):
     return make_planner(name, **{**SMALL[name], **kw})
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Planning is many tiny ops: on a shared 2-core box intra-op threads only contend."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 class LinearModel(WorldModel):
     """z' = A z + B a: a tiny exact model for control tests."""
 
@@ -211,7 +220,8 @@ def test_ilqr_balances_the_oracle_pendulum():
     oracle = StateOracle("Pendulum-v1", dt=0.05)
     cost = QuadraticCost(oracle.state_to_latent(np.zeros(2)), Q=[1, 1, 0.1], R=0.01)
     planner = ILQR(5, horizon=10)
-    z = oracle.state_to_latent(np.array([0.5, 0.0]))[None]
+    # 0.25 rad: inside the region where 2 N·m can hold the pole (15 sin θ < 3 · 2).
+    z = oracle.state_to_latent(np.array([0.25, 0.0]))[None]
     for _ in range(40):
         a = planner.plan(oracle, z, cost, oracle.action_space)
         z = oracle.transition(z, torch.as_tensor(a) / 2.0)
@@ -222,7 +232,9 @@ def test_cem_balances_the_oracle_cartpole():
     env = gym.make("CartPole-v1")
     env.reset(seed=0)
     oracle = StateOracle(env=env)
-    cost = QuadraticCost(oracle.state_to_latent(goal_state_for("CartPole-v1")), R=0.0)
+    # Weight the pole angle: over a 0.2 s horizon the cart's speed would otherwise dominate.
+    goal = oracle.state_to_latent(goal_state_for("CartPole-v1"))
+    cost = QuadraticCost(goal, Q=[0.01, 0.1, 100.0, 1.0], R=0.0)
     planner = CEM(100, 10, 3, horizon=default_horizon("CartPole-v1"), seed=0)
     env.unwrapped.state = np.array([0.0, 0.0, 0.15, 0.0])
     for t in range(100):
@@ -261,7 +273,9 @@ def test_quadratic_cost_batched_goals():
     goals = torch.tensor([[0.0, 0.0], [1.0, 1.0]])
     cost = QuadraticCost(goals, Q=1.0, R=0.0)
     z = torch.ones(2, 3, 4, 2)
-    torch.testing.assert_close(cost(z, torch.zeros(2, 3, 4, 1)), torch.tensor([[8.0] * 3, [0.0] * 3]))
+    torch.testing.assert_close(
+        cost(z, torch.zeros(2, 3, 4, 1)), torch.tensor([[8.0] * 3, [0.0] * 3])
+    )
     with pytest.raises(ValueError, match="rows"):
         cost(torch.ones(3, 1, 1, 2), torch.zeros(3, 1, 1, 1))
 
@@ -290,7 +304,9 @@ def test_unsupported_spaces(name):
 
 def test_ilqr_refuses_discrete():
     with pytest.raises(TypeError, match="Discrete"):
-        ILQR().plan(MLPModel(3, 2), torch.zeros(1, 3), QuadraticCost(torch.zeros(3)), gym.spaces.Discrete(2))
+        ILQR().plan(
+            MLPModel(3, 2), torch.zeros(1, 3), QuadraticCost(torch.zeros(3)), gym.spaces.Discrete(2)
+        )
 
 
 @pytest.mark.parametrize("name", list(PLANNERS))
@@ -302,7 +318,7 @@ def test_bad_latents_and_mismatched_model(name):
     with pytest.raises(ValueError, match="NaN"):
         planner.plan(model, torch.full((1, 3), float("nan")), cost, space)
     with pytest.raises(ValueError, match="action_dim"):
-        planner.plan(model, torch.zeros(1, 3), cost, SPACES["discrete"])
+        planner.plan(model, torch.zeros(1, 3), cost, gym.spaces.Box(-1, 1, (2,), np.float32))
     bad_cost = lambda z, a: z.sum(-1)  # forgot to sum over the horizon
     if name != "ilqr":
         with pytest.raises(ValueError, match="cost returned shape"):

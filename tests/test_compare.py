@@ -1,0 +1,82 @@
+"""ccmbrl.compare: MPC vs SB3 agents on one env and budget, one TensorBoard root, one table."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from ccmbrl.compare import ALGOS, ComparisonResult, compare, default_algos, plot_runs
+
+PENDULUM = "ccmbrl/PixelPendulum-v1"
+TINY_MPC = dict(
+    horizon=3,
+    planner_kwargs=dict(num_samples=16, num_elites=4, iterations=1),
+    n_epochs=1,
+    batch_size=16,
+)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """Tiny models run faster on one thread, and much faster when the 2 cores are shared."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_compare_pendulum_tiny(tmp_path) -> None:
+    root = tmp_path / "runs"
+    result = compare(
+        PENDULUM,
+        48,
+        algos=("MPC", "PPO", "SAC", "SAC-state"),
+        tensorboard_log=str(root),
+        n_eval_episodes=2,
+        mpc_kwargs=TINY_MPC,
+        sb3_kwargs={"SAC": dict(learning_starts=40, batch_size=8)},
+        env_kwargs=dict(max_episode_steps=16),
+        device="cpu",
+        print_table=False,
+    )
+    assert isinstance(result, ComparisonResult)
+    assert [r["algo"] for r in result.rows] == ["MPC", "PPO", "SAC", "SAC-state"]
+    assert [r["observations"] for r in result.rows] == ["pixels"] * 3 + ["state"]
+    for row in result.rows:
+        assert np.isfinite(row["mean_return"]) and row["std_return"] >= 0.0
+        assert -16 * 16.3 <= row["mean_return"] <= 0.0  # pendulum rewards are in [-16.3, 0]
+        assert os.path.isdir(row["run_dir"])
+    assert sorted(os.listdir(root)) == ["MPC_1", "PPO_1", "SAC-state_1", "SAC_1"]
+    table = result.to_markdown()
+    assert "| MPC | pixels |" in table and "±" in table
+
+    result.save(tmp_path / "table.json")
+    saved = json.loads((tmp_path / "table.json").read_text())
+    assert saved["rows"][0]["algo"] == "MPC" and saved["total_timesteps"] == 48
+
+    drawn = plot_runs(root, tmp_path / "curves.png")
+    assert set(drawn) == {"MPC_1", "PPO_1", "SAC_1", "SAC-state_1"}
+    assert (tmp_path / "curves.png").stat().st_size > 1000
+
+
+def test_default_algos() -> None:
+    assert default_algos(PENDULUM) == ("MPC", "PPO", "SAC", "SAC-state")
+    assert default_algos("ccmbrl/PixelCartPole-v1") == ("MPC", "PPO", "DQN", "DQN-state")
+    assert set(default_algos(PENDULUM)) <= set(ALGOS)
+
+
+def test_compare_bad_input(tmp_path) -> None:
+    with pytest.raises(ValueError, match="unknown algo 'A2C'"):
+        compare(PENDULUM, 10, algos=("A2C",), tensorboard_log=None)
+    with pytest.raises(ValueError, match="SAC needs continuous actions"):
+        compare("ccmbrl/PixelCartPole-v1", 10, algos=("SAC",), tensorboard_log=None)
+    with pytest.raises(ValueError, match="DQN needs Discrete actions"):
+        compare(PENDULUM, 10, algos=("DQN",), tensorboard_log=None)
+    with pytest.raises(ValueError, match="total_timesteps"):
+        compare(PENDULUM, 0)
+    with pytest.raises(ValueError, match="is not a folder"):
+        plot_runs(tmp_path / "missing", tmp_path / "x.png")

@@ -1,0 +1,192 @@
+"""ccmbrl.models: the WorldModel interface over every registered model, E2C specifics, save/load."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from ccmbrl.models import AE, E2C, MODELS, WorldModel, model_class, register_model
+
+SMALL = (2, 16, 16)  # generic architecture, fast
+
+
+def _batch(obs_shape, m, b=4, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randint(0, 256, (b, *obs_shape), dtype=torch.uint8, generator=g)
+    nxt = torch.randint(0, 256, (b, *obs_shape), dtype=torch.uint8, generator=g)
+    return {"obs": obs, "next_obs": nxt, "action": torch.rand(b, m, generator=g) * 2 - 1}
+
+
+def _fd_jacobians(model, z, a, h=1e-5):
+    """Central finite differences of model.transition in float64."""
+    n, m = z.shape[-1], a.shape[-1]
+    A, B = torch.zeros(n, n, dtype=torch.float64), torch.zeros(n, m, dtype=torch.float64)
+    for j in range(n):
+        dz = torch.zeros(n, dtype=torch.float64)
+        dz[j] = h
+        A[:, j] = (model.transition(z + dz, a) - model.transition(z - dz, a)) / (2 * h)
+    for j in range(m):
+        da = torch.zeros(m, dtype=torch.float64)
+        da[j] = h
+        B[:, j] = (model.transition(z, a + da) - model.transition(z, a - da)) / (2 * h)
+    return A, B
+
+
+def test_registry_has_both_models():
+    assert MODELS["E2C"] is E2C and MODELS["AE"] is AE
+    assert model_class("AE") is AE
+    with pytest.raises(ValueError, match="unknown world model"):
+        model_class("Nope")
+    with pytest.raises(TypeError, match="not a WorldModel"):
+        register_model(dict)
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+@pytest.mark.parametrize("obs_shape,arch,n", [((2, 48, 48), "pendulum", 2), ((2, 80, 80), "cartpole", 4), ((3, 20, 28), "generic", 4)])
+def test_interface_shapes_and_presets(name, obs_shape, arch, n):
+    torch.manual_seed(0)
+    model = MODELS[name](obs_shape, 1)
+    assert isinstance(model, WorldModel)
+    assert model.architecture == arch and model.latent_dim == n
+    assert model.obs_shape == obs_shape and model.action_dim == 1
+    batch = _batch(obs_shape, 1, b=3)
+    q = model.encode(batch["obs"])
+    assert isinstance(q, torch.distributions.Normal) and q.loc.shape == (3, n)
+    # uint8 and its float equivalent encode identically; extra leading dims are kept
+    torch.testing.assert_close(q.loc, model.encode(batch["obs"].float() / 255).loc)
+    assert model.encode(batch["obs"].reshape(1, 3, *obs_shape)).loc.shape == (1, 3, n)
+    x = model.decode(q.loc)
+    assert x.shape == (3, *obs_shape) and x.min() >= 0 and x.max() <= 1
+    assert model.transition(q.loc, batch["action"]).shape == (3, n)
+    A, B = model.linearize(q.loc, batch["action"])
+    assert A.shape == (3, n, n) and B.shape == (3, n, 1)
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_loss_reports_every_term_and_z(name):
+    torch.manual_seed(0)
+    model = MODELS[name](SMALL, 2)
+    loss, info = model.loss(_batch(SMALL, 2, b=5))
+    assert loss.dim() == 0 and torch.isfinite(loss)
+    z = info.pop("_z")
+    assert z.shape == (5, model.latent_dim) and z.requires_grad
+    assert {"train/recon_bce", "train/pred_bce", "train/model_loss"} <= set(info)
+    assert all(isinstance(v, float) and np.isfinite(v) for v in info.values())
+    assert info["train/model_loss"] == pytest.approx(loss.item(), rel=1e-5)
+    loss.backward()
+    grads = [p.grad for p in model.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+
+
+def test_e2c_loss_terms():
+    torch.manual_seed(0)
+    model = E2C(SMALL, 1, lam=0.45)
+    _, info = model.loss(_batch(SMALL, 1))
+    assert {"train/kl", "train/kl_transition"} <= set(info)
+    assert info["train/kl"] >= 0 and info["train/kl_transition"] >= -1e-4
+    total = info["train/recon_bce"] + info["train/pred_bce"] + info["train/kl"]
+    total += 0.45 * info["train/kl_transition"]
+    assert info["train/model_loss"] == pytest.approx(total, rel=1e-4)
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_default_autograd_linearize_matches_finite_differences(name):
+    torch.manual_seed(0)
+    model = MODELS[name](SMALL, 2, latent_dim=3).double()
+    z, a = torch.randn(3, dtype=torch.float64), torch.randn(2, dtype=torch.float64)
+    A, B = WorldModel.linearize(model, z, a)
+    A_fd, B_fd = _fd_jacobians(model, z, a)
+    torch.testing.assert_close(A, A_fd, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(B, B_fd, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("form", ["full", "rank1"])
+def test_e2c_jacobian_sources(form):
+    torch.manual_seed(0)
+    model = E2C(SMALL, 1, latent_dim=3, transition_form=form, jacobian="model").double()
+    with torch.no_grad():  # make A(z) clearly depend on z
+        model.trans[-1].weight.mul_(20.0)
+    z, a = torch.randn(5, 3, dtype=torch.float64), torch.randn(5, 1, dtype=torch.float64)
+    A_head, B_head, _ = model.dynamics(z)
+    A, B = model.linearize(z, a)
+    torch.testing.assert_close(A, A_head)
+    torch.testing.assert_close(B, B_head)
+    if form == "rank1":  # A - I = v rᵀ has rank one
+        assert (torch.linalg.matrix_rank(A - torch.eye(3, dtype=torch.float64)) <= 1).all()
+    model.jacobian = "autograd"
+    A_auto, B_auto = model.linearize(z, a)
+    A_fd, B_fd = _fd_jacobians(model, z[0], a[0])
+    torch.testing.assert_close(A_auto[0], A_fd, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(B_auto[0], B_fd, rtol=1e-5, atol=1e-6)
+    # the heads are not the true Jacobian when A, B depend on z
+    assert (A_auto - A_head).abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_save_load_roundtrip(name, tmp_path):
+    torch.manual_seed(0)
+    kw = {"transition_form": "rank1", "jacobian": "autograd", "lam": 1.0} if name == "E2C" else {}
+    model = MODELS[name](SMALL, 2, latent_dim=3, **kw)
+    path = model.save(tmp_path / "sub" / "model")
+    assert path.name == "model.pt" and path.is_file()
+    assert [p.name for p in path.parent.iterdir()] == ["model.pt"]  # no temporary file left
+    payload = torch.load(path, weights_only=True)  # nothing but tensors and strings
+    assert payload["class"] == name
+    for loaded in (WorldModel.load(tmp_path / "sub" / "model"), MODELS[name].load(path)):
+        assert type(loaded) is type(model) and loaded.config() == model.config()
+        batch = _batch(SMALL, 2)
+        torch.testing.assert_close(loaded.encode(batch["obs"]).loc, model.encode(batch["obs"]).loc)
+    other = AE if name == "E2C" else E2C
+    with pytest.raises(TypeError, match="load it with WorldModel.load"):
+        other.load(path)
+    with pytest.raises(FileNotFoundError):
+        WorldModel.load(tmp_path / "missing")
+
+
+class _PixelEnv(gym.Env):
+    def __init__(self, shape, action_space):
+        self.observation_space = gym.spaces.Box(0, 255, shape, np.uint8)
+        self.action_space = action_space
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_for_spaces_and_for_env(name):
+    cls = MODELS[name]
+    box = gym.spaces.Box(-2.0, 2.0, (1,), np.float32)
+    m = cls.for_spaces(gym.spaces.Box(0, 255, (2, 48, 48), np.uint8), box)
+    assert (m.architecture, m.latent_dim, m.action_dim) == ("pendulum", 2, 1)
+    m = cls.for_env(_PixelEnv((2, 80, 80), gym.spaces.Discrete(2)))
+    assert (m.architecture, m.latent_dim, m.action_dim) == ("cartpole", 4, 2)
+    m = cls.for_env(_PixelEnv((2, 48, 48), box), latent_dim=3)
+    assert m.latent_dim == 3
+    with pytest.raises(ValueError, match="image Box"):
+        cls.for_spaces(gym.spaces.Box(-1, 1, (3,)), box)
+
+
+def test_for_env_id():
+    model = E2C.for_env("ccmbrl/PixelPendulum-v1")
+    assert model.obs_shape == (2, 48, 48) and model.latent_dim == 2 and model.action_dim == 1
+    assert model.lam == 0.45 and model.architecture == "pendulum"
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_bad_input(name):
+    cls = MODELS[name]
+    model = cls(SMALL, 1)
+    with pytest.raises(ValueError, match="obs_shape"):
+        model.encode(torch.zeros(2, 2, 8, 8, dtype=torch.uint8))
+    with pytest.raises(ValueError, match="NaN"):
+        model.encode(torch.full((2, *SMALL), float("nan")))
+    with pytest.raises(ValueError, match="architecture"):
+        cls(SMALL, 1, architecture="resnet")
+    with pytest.raises(ValueError, match="divisible by 8"):
+        cls((2, 20, 20), 1, architecture="cartpole")
+
+
+def test_e2c_bad_options():
+    with pytest.raises(ValueError, match="transition_form"):
+        E2C(SMALL, 1, transition_form="diag")
+    with pytest.raises(ValueError, match="jacobian"):
+        E2C(SMALL, 1, jacobian="numeric")
+    with pytest.raises(ValueError, match="lam"):
+        E2C(SMALL, 1, lam=-1.0)
