@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import shutil
 import sys
-import tempfile
 import time
 import weakref
 from collections.abc import Sequence
@@ -14,6 +13,7 @@ from typing import Any, ClassVar, TypeVar
 import gymnasium as gym
 import numpy as np
 import torch
+from ccmbrl.agents.buffer import add_dataset, as_dataset, make_replay_buffer, transitions
 from ccmbrl.agents.policy import MPCPolicy
 from ccmbrl.envs import base_env_id, reset_to_state
 from gymnasium import spaces
@@ -22,8 +22,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
-from tensordict import TensorDict
-from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer
 
 from ccmbrl.data import TransitionDataset
 from ccmbrl.losses import ControllabilityLoss
@@ -324,85 +323,22 @@ class MPCAgent(BaseAlgorithm):
         self.policy.reseed()
 
     def _setup_buffer(self) -> None:
-        self._buffer_dir = tempfile.mkdtemp(prefix="ccmbrl_mpc_buffer_")
+        self.replay_buffer, self._buffer_dir = make_replay_buffer(self.buffer_size, self.batch_size)
         # Remove the memmap files with the agent (or at interpreter exit).
         self._buffer_cleanup = weakref.finalize(self, shutil.rmtree, self._buffer_dir, True)
-        storage = LazyMemmapStorage(self.buffer_size, scratch_dir=self._buffer_dir)
-        self.replay_buffer = TensorDictReplayBuffer(storage=storage, batch_size=self.batch_size)
         if self._seed_dataset is not None:
-            self._add_dataset(self._seed_dataset)
+            add_dataset(
+                self.replay_buffer, self._seed_dataset, self.observation_space, self.action_space
+            )
             self._seed_dataset = None
-
-    def _add_dataset(self, dataset: TransitionDataset) -> None:
-        if tuple(dataset.obs.shape[1:]) != tuple(self.observation_space.shape):
-            raise ValueError(
-                f"dataset observations of shape {tuple(dataset.obs.shape[1:])} do not match the "
-                f"env's {self.observation_space.shape}: collect the dataset on this env"
-            )
-        if dataset.action_space != self.action_space:
-            raise ValueError(
-                f"dataset action space {dataset.action_space} does not match the env's "
-                f"{self.action_space}: collect the dataset on this env"
-            )
-        n = len(dataset)
-        reward = dataset.reward if dataset.reward is not None else torch.zeros(n)
-        terminated = (
-            dataset.terminated if dataset.terminated is not None else torch.zeros(n, dtype=bool)
-        )
-        for i in range(0, n, 4096):  # chunks keep the peak memory small for big datasets
-            j = min(n, i + 4096)
-            self.replay_buffer.extend(
-                self._transitions(
-                    dataset.obs[i:j],
-                    dataset.action[i:j],
-                    dataset.next_obs[i:j],
-                    reward[i:j],
-                    terminated[i:j],
-                )
-            )
-
-    def _transitions(
-        self, obs: Any, action: Any, next_obs: Any, reward: Any, terminated: Any
-    ) -> TensorDict:
-        """A batch of transitions in the buffer's layout (raw env actions, as in datasets)."""
-        if isinstance(self.action_space, spaces.Discrete):
-            action = torch.as_tensor(np.asarray(action), dtype=torch.int64).reshape(-1)
-        else:
-            action = torch.as_tensor(np.asarray(action), dtype=torch.float32)
-            action = action.reshape(-1, *self.action_space.shape)
-        n = action.shape[0]
-        return TensorDict(
-            obs=torch.as_tensor(np.asarray(obs), dtype=torch.uint8).reshape(
-                n, *self.observation_space.shape
-            ),
-            action=action,
-            next_obs=torch.as_tensor(np.asarray(next_obs), dtype=torch.uint8).reshape(
-                n, *self.observation_space.shape
-            ),
-            reward=torch.as_tensor(np.asarray(reward), dtype=torch.float32).reshape(n),
-            terminated=torch.as_tensor(np.asarray(terminated), dtype=torch.bool).reshape(n),
-            batch_size=[n],
-        )
 
     def buffer_dataset(self) -> TransitionDataset:
         """The replay buffer's content as a ``TransitionDataset`` (memory-mapped views, no copy).
 
         :return: a dataset of every transition stored so far
         """
-        n = len(self.replay_buffer)
-        if n == 0:
-            raise ValueError("the replay buffer is empty: step the env (learn) or pass dataset=...")
-        td = self.replay_buffer.storage._storage[:n]  # views into the memmap files
-        return TransitionDataset.from_tensors(
-            obs=td["obs"],
-            action=td["action"],
-            next_obs=td["next_obs"],
-            reward=td["reward"],
-            terminated=td["terminated"],
-            observation_space=self.observation_space,
-            action_space=self.action_space,
-            env_id=self.base_env_id,
-            meta={"source": "MPCAgent.replay_buffer"},
+        return as_dataset(
+            self.replay_buffer, self.observation_space, self.action_space, self.base_env_id
         )
 
     # -- properties ----------------------------------------------------------------------------
@@ -545,7 +481,15 @@ class MPCAgent(BaseAlgorithm):
                     next_obs[i] = infos[i]["terminal_observation"]
                 terminated[i] = not infos[i].get("TimeLimit.truncated", False)
         self.replay_buffer.extend(
-            self._transitions(self._last_obs, actions, next_obs, rewards, terminated)
+            transitions(
+                self.observation_space,
+                self.action_space,
+                self._last_obs,
+                actions,
+                next_obs,
+                rewards,
+                terminated,
+            )
         )
         self._last_obs = new_obs
         self._last_episode_starts = dones

@@ -59,8 +59,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(2)
     torch.manual_seed(0)
-    n_data, epochs = (2_000, 2) if args.quick else (15_000, 15)
-    n_starts, steps = (2, 30) if args.quick else (10, 100)
+    n_data, epochs = (1_000, 1) if args.quick else (15_000, 15)
+    n_starts, steps = (1, 20) if args.quick else (10, 100)
 
     env = gym.make(ENV_ID, dt=0.1)
     protocol = ev.get_protocol("pendulum-swingup")

@@ -94,16 +94,21 @@ class LatentEnv(ModelBasedEnvBase):
         )
 
 
-def median_ms(fn, repeats: int, warmup: int) -> tuple[float, list[float]]:
-    """Median wall time of ``fn()`` in ms over ``repeats`` calls after ``warmup`` calls."""
+def round_robin_ms(fns: dict, repeats: int, warmup: int) -> dict[str, float]:
+    """Median wall time in ms of each ``fn()``, calling them in turn in every round.
+
+    Interleaving keeps a drifting machine load from favouring whichever runs first.
+    """
     for _ in range(warmup):
-        fn()
-    times = []
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times), times
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append((time.perf_counter() - start) * 1e3)
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
 class LatentMLP(WorldModel):
@@ -137,12 +142,26 @@ def time_model(model: WorldModel, space: gym.Space, repeats: int, warmup: int) -
     goal, z = torch.randn(n), torch.randn(1, n)
     q, r = 1.0, 0.01
     cost = QuadraticCost(goal, Q=q, R=r)
-    results: dict[str, dict] = {}
+    fns, configs = {}, {}
     for name, kw in PLANNER_CONFIGS.items():
         planner = make_planner(name, horizon=HORIZON, seed=0, **kw)
-        med, _ = median_ms(lambda p=planner: p.plan(model, z, cost, space), repeats, warmup)
-        results[name] = {"ms_per_action": med, "config": {**kw, "horizon": HORIZON}}
-        print(f"  ccmbrl {name:7s}      {med:8.2f} ms/action  (median of {repeats})")
+        fns[name] = lambda p=planner: p.plan(model, z, cost, space)
+        configs[name] = {**kw, "horizon": HORIZON}
+    env = LatentEnv(_LatentStep(model, goal, q, r), n, m)
+    torchrl_cem = CEMPlanner(env, HORIZON, ITERATIONS, SAMPLES, ELITES)
+    td = TensorDict({"hidden_observation": z.clone()}, batch_size=[1])
+
+    def torchrl_plan() -> None:
+        with torch.no_grad():
+            torchrl_cem(td.clone())
+
+    fns["torchrl_cem"] = torchrl_plan
+    configs["torchrl_cem"] = {
+        "num_candidates": SAMPLES,
+        "top_k": ELITES,
+        "optim_steps": ITERATIONS,
+        "planning_horizon": HORIZON,
+    }
     # The floor: CEM's model calls alone (iterations × horizon transitions of all samples).
     zs, acts = torch.randn(SAMPLES, n), torch.rand(SAMPLES, m) * 2 - 1
 
@@ -151,23 +170,15 @@ def time_model(model: WorldModel, space: gym.Space, repeats: int, warmup: int) -
             for _ in range(ITERATIONS * HORIZON):
                 model.transition(zs, acts)
 
-    floor, _ = median_ms(model_only, repeats, warmup)
-    results["cem_model_calls_only"] = {"ms_per_action": floor}
-    print(f"  (CEM's {ITERATIONS * HORIZON} transition calls alone: {floor:8.2f} ms)")
-    env = LatentEnv(_LatentStep(model, goal, q, r), n, m)
-    torchrl_cem = CEMPlanner(env, HORIZON, ITERATIONS, SAMPLES, ELITES)
-    td = TensorDict({"hidden_observation": z.clone()}, batch_size=[1])
-    with torch.no_grad():
-        med, _ = median_ms(lambda: torchrl_cem(td.clone()), repeats, warmup)
-    results["torchrl_cem"] = {
-        "ms_per_action": med,
-        "config": {
-            "num_candidates": SAMPLES,
-            "top_k": ELITES,
-            "optim_steps": ITERATIONS,
-            "planning_horizon": HORIZON,
-        },  # fmt: skip
-    }
+    fns["cem_model_calls_only"] = model_only
+    configs["cem_model_calls_only"] = {"transition_calls": ITERATIONS * HORIZON, "rows": SAMPLES}
+    medians = round_robin_ms(fns, repeats, warmup)
+    results = {k: {"ms_per_action": v, "config": configs[k]} for k, v in medians.items()}
+    for name in PLANNER_CONFIGS:
+        print(f"  ccmbrl {name:7s}      {medians[name]:8.2f} ms/action  (median of {repeats})")
+    print(f"  (CEM's {ITERATIONS * HORIZON} transition calls alone: "
+          f"{medians['cem_model_calls_only']:8.2f} ms)")  # fmt: skip
+    med = medians["torchrl_cem"]
     speedup = med / results["cem"]["ms_per_action"]
     print(f"  torchrl CEMPlanner  {med:8.2f} ms/action  -> ccmbrl CEM is {speedup:.2f}x faster")
     return {"results": results, "cem_speedup_vs_torchrl": speedup}

@@ -105,15 +105,23 @@ class ComparisonResult:
         os.replace(tmp, path)
 
 
-def _ppo_n_steps(total_timesteps: int) -> int:
-    # PPO collects whole rollouts: keep n_steps small enough for >= 4 updates within the budget,
-    # a multiple of its batch size 64, and at most SB3's default 2048.
-    return int(min(2048, max(64, (total_timesteps // 4) // 64 * 64)))
+def _largest_divisor(n: int, at_most: int) -> int:
+    return max(d for d in range(1, max(1, min(n, at_most)) + 1) if n % d == 0)
+
+
+def _ppo_sizes(total_timesteps: int) -> dict[str, int]:
+    # PPO collects whole rollouts of n_steps: pick n_steps dividing the budget (so PPO takes
+    # exactly total_timesteps steps), at most SB3's 2048 and small enough for >= 4 updates, and a
+    # minibatch size dividing n_steps, at most SB3's 64.
+    n_steps = _largest_divisor(total_timesteps, min(2048, max(1, total_timesteps // 4)))
+    if n_steps < 16:  # an awkward budget (e.g. prime): accept a little overshoot instead
+        n_steps = max(16, min(2048, total_timesteps // 4))
+    return {"n_steps": n_steps, "batch_size": _largest_divisor(n_steps, 64)}
 
 
 def _sb3_defaults(name: str, total_timesteps: int) -> dict[str, Any]:
     if name == "PPO":
-        return {"n_steps": _ppo_n_steps(total_timesteps)}
+        return _ppo_sizes(total_timesteps)
     # an image replay buffer of SB3's default 1e6 transitions would need many GB of RAM
     return {"buffer_size": int(min(100_000, max(1_000, total_timesteps)))}
 

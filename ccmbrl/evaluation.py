@@ -621,7 +621,8 @@ def prediction_error(
             continue
         zs = open_loop_latents(model, obs[0], acts[:T], env.action_space)
         with torch.no_grad():
-            p = model.decode(zs[1:]).clamp(1e-6, 1 - 1e-6).double()
+            # a diverged open-loop prediction (inf/NaN latents) counts as an uninformative 0.5
+            p = torch.nan_to_num(model.decode(zs[1:]).double(), nan=0.5).clamp(1e-6, 1 - 1e-6)
         target = torch.as_tensor(obs[1:], dtype=torch.float64) / 255.0
         per_step = torch.nn.functional.binary_cross_entropy(p, target, reduction="none")
         per_step = per_step.flatten(1).mean(1)
@@ -633,6 +634,7 @@ def prediction_error(
             if probe is not None:
                 serr[k].append(float(rms[k]))
     out = {f"pred_error_{k + 1}": float(np.mean(v)) if v else math.nan for k, v in enumerate(bce)}
+    serr = [[e for e in v if math.isfinite(e)] for v in serr]  # diverged latents are left out
     if probe is not None:
         out.update(
             {

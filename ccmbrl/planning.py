@@ -8,6 +8,7 @@ is no Python loop over samples, only over the horizon and the optimiser's iterat
 
 from __future__ import annotations
 
+import abc
 import math
 from collections.abc import Callable
 from typing import Any
@@ -178,7 +179,7 @@ def _check_float(value: Any, name: str, low: float, high: float = math.inf) -> f
     return float(value)
 
 
-class Planner:
+class Planner(abc.ABC):
     """Base class: receding-horizon optimisation of model-space action sequences.
 
     :meth:`plan` returns env actions for a batch of latents. The optimised sequence of each row is
@@ -293,11 +294,11 @@ class Planner:
         self._solution, self._kind = seq, kind
         return from_model_action(action_space, seq[:, 0])
 
+    @abc.abstractmethod
     def _optimise(
         self, model: WorldModel, z: torch.Tensor, cost: CostFn, init: torch.Tensor, kind: str
     ) -> torch.Tensor:
-        """Return the optimised sequence ``(B, H, m)`` starting from ``init``."""
-        raise NotImplementedError
+        """The optimised sequence ``(B, H, m)`` starting from ``init`` (each planner its own)."""
 
     # shared by the samplers
     @staticmethod
@@ -318,6 +319,23 @@ class Planner:
                 "the horizon and the latent dimensions"
             )
         return c
+
+    @classmethod
+    def _around(cls, center, spread, kind: str, samples: int, g: torch.Generator) -> torch.Tensor:
+        """``samples`` candidates ``(B, S, H, m)``; candidate 0 is ``center`` (its mode) itself.
+
+        Box: ``center + spread · N(0, 1)`` clipped to [-1, 1] (``spread``: per-step std). Discrete:
+        one-hot draws from the per-step probabilities ``spread``.
+        """
+        if kind == "box":
+            B, H, m = center.shape
+            eps = torch.randn(B, samples, H, m, generator=g, device=center.device)
+            a = (center.unsqueeze(1) + spread.unsqueeze(1) * eps).clamp_(-1.0, 1.0)
+            a[:, 0] = center
+            return a
+        idx = cls._categorical(spread, samples, g)
+        idx[:, 0] = center.argmax(-1)
+        return nn.functional.one_hot(idx, center.shape[-1]).to(torch.float32)
 
     @staticmethod
     def _categorical(probs: torch.Tensor, samples: int, g: torch.Generator) -> torch.Tensor:
@@ -422,14 +440,7 @@ class CEM(Planner):
         mean = init if kind == "box" else (1.0 - self.uniform_mix) * init + self.uniform_mix / m
         std = torch.full_like(mean, self.init_std)
         for _ in range(self.iterations):
-            if kind == "box":
-                eps = torch.randn(B, S, H, m, generator=g, device=z.device)
-                a = (mean.unsqueeze(1) + std.unsqueeze(1) * eps).clamp_(-1.0, 1.0)
-                a[:, 0] = mean
-            else:
-                idx = self._categorical(mean, S, g)
-                idx[:, 0] = mean.argmax(-1)
-                a = nn.functional.one_hot(idx, m).to(torch.float32)
+            a = self._around(mean, std if kind == "box" else mean, kind, S, g)
             c = self._evaluate(model, z, a, cost)
             top = c.topk(E, dim=1, largest=False).indices
             elites = a.gather(1, top[:, :, None, None].expand(B, E, H, m))
@@ -486,14 +497,10 @@ class MPPI(Planner):
         nominal = init
         for _ in range(self.iterations):
             if kind == "box":
-                eps = torch.randn(B, S, H, m, generator=g, device=z.device) * self.noise_std
-                a = (nominal.unsqueeze(1) + eps).clamp_(-1.0, 1.0)
-                a[:, 0] = nominal
+                spread = torch.full_like(nominal, self.noise_std)
             else:
-                probs = (1.0 - self.noise_std) * nominal + self.noise_std / m
-                idx = self._categorical(probs, S, g)
-                idx[:, 0] = nominal.argmax(-1)
-                a = nn.functional.one_hot(idx, m).to(torch.float32)
+                spread = (1.0 - self.noise_std) * nominal + self.noise_std / m
+            a = self._around(nominal, spread, kind, S, g)
             c = self._evaluate(model, z, a, cost)
             w = torch.softmax(-(c - c.min(1, keepdim=True).values) / self.temperature, dim=1)
             nominal = torch.einsum("bs,bshm->bhm", w, a)
@@ -561,6 +568,41 @@ class ILQR(Planner):
         luu = torch.diagonal(huu, dim1=1, dim2=3).permute(0, 3, 1, 2)
         return lz, lzz, lu, luu
 
+    @staticmethod
+    def _backward(A, Bm, lz, lzz, lu, luu, mu):
+        """Riccati recursion: feedback gains ``K_k`` (B, m, n) and feed-forwards ``k_k`` (B, m)."""
+        B, H, n, m = Bm.shape
+        eye = torch.eye(m, device=A.device)
+        # Riccati recursion in the joint (z, a) form: Q = Fᵀ V F + l, with F = [A B].
+        F = torch.cat([A, Bm], -1)
+        FT = F.transpose(-1, -2)
+        lbig = torch.zeros(B, H, n + m, n + m, device=A.device)
+        lbig[:, :, n:, n:] = luu
+        eye_n = torch.eye(n, device=A.device).expand(B, n, n)
+        zeros_n = torch.zeros(B, n, 1, device=A.device)
+        Vx, Vxx = lz[:, -1, :, None], lzz[:, -1]
+        gains, ffs = [None] * H, [None] * H
+        for k in reversed(range(H)):
+            qv = FT[:, k] @ Vx
+            qv = torch.cat([qv[:, :n], qv[:, n:] + lu[:, k, :, None]], 1)
+            Qbig = FT[:, k] @ Vxx @ F[:, k] + lbig[:, k]
+            Quu, Qux = Qbig[:, n:, n:], Qbig[:, n:, :n]
+            rhs = -torch.cat([qv[:, n:], Qux], -1)
+            if m == 1:  # a scalar division is ~10x cheaper than a batched solve
+                sol = rhs / (Quu + mu[:, None, None])
+            else:
+                sol = torch.linalg.solve(Quu + mu[:, None, None] * eye, rhs)
+            kff, K = sol[..., :1], sol[..., 1:]
+            # V(z) = Q(z, K z + k): with M = [I; K], g = [0; k]
+            M, g = torch.cat([eye_n, K], 1), torch.cat([zeros_n, kff], 1)
+            MT = M.transpose(1, 2)
+            Vxx, Vx = MT @ Qbig @ M, MT @ (Qbig @ g + qv)
+            Vxx = 0.5 * (Vxx + Vxx.transpose(1, 2))
+            if k > 0:  # the state cost of z_k, charged where the previous action led
+                Vx, Vxx = Vx + lz[:, k - 1, :, None], Vxx + lzz[:, k - 1]
+            gains[k], ffs[k] = K, kff[..., 0]
+        return gains, ffs
+
     def _optimise(self, model, z, cost, init, kind):
         B, H, m = init.shape
         u = init.clamp(-1.0, 1.0)
@@ -572,7 +614,6 @@ class ILQR(Planner):
         J = cost(zs[:, None], u[:, None])[:, 0]
         mu = torch.full((B,), self.reg, device=z.device)
         alphas = torch.tensor(self.step_sizes, device=z.device)
-        eye = torch.eye(m, device=z.device)
         for _ in range(self.iterations):
             x = torch.cat([z[:, None], zs[:, :-1]], 1)  # z_0 … z_{H-1}, where each action acts
             A, Bm = model.linearize(x, u)
@@ -580,35 +621,7 @@ class ILQR(Planner):
             lz, lzz, lu, luu = self._quadratize(cost, zs, u)
             lzz = lzz.expand(B, H, *lzz.shape[-2:])
             luu = luu.expand(B, H, m, m)
-            # Riccati recursion in the joint (z, a) form: Q = Fᵀ V F + l, with F = [A B].
-            n = z.shape[1]
-            F = torch.cat([A, Bm], -1)
-            FT = F.transpose(-1, -2)
-            lbig = torch.zeros(B, H, n + m, n + m, device=z.device)
-            lbig[:, :, n:, n:] = luu
-            eye_n = torch.eye(n, device=z.device).expand(B, n, n)
-            zeros_n = torch.zeros(B, n, 1, device=z.device)
-            Vx, Vxx = lz[:, -1, :, None], lzz[:, -1]
-            gains, ffs = [None] * H, [None] * H
-            for k in reversed(range(H)):
-                qv = FT[:, k] @ Vx
-                qv = torch.cat([qv[:, :n], qv[:, n:] + lu[:, k, :, None]], 1)
-                Qbig = FT[:, k] @ Vxx @ F[:, k] + lbig[:, k]
-                Quu, Qux = Qbig[:, n:, n:], Qbig[:, n:, :n]
-                rhs = -torch.cat([qv[:, n:], Qux], -1)
-                if m == 1:  # a scalar division is ~10x cheaper than a batched solve
-                    sol = rhs / (Quu + mu[:, None, None])
-                else:
-                    sol = torch.linalg.solve(Quu + mu[:, None, None] * eye, rhs)
-                kff, K = sol[..., :1], sol[..., 1:]
-                # V(z) = Q(z, K z + k): with M = [I; K], g = [0; k]
-                M, g = torch.cat([eye_n, K], 1), torch.cat([zeros_n, kff], 1)
-                MT = M.transpose(1, 2)
-                Vxx, Vx = MT @ Qbig @ M, MT @ (Qbig @ g + qv)
-                Vxx = 0.5 * (Vxx + Vxx.transpose(1, 2))
-                if k > 0:  # the state cost of z_k, charged where the previous action led
-                    Vx, Vxx = Vx + lz[:, k - 1, :, None], Vxx + lzz[:, k - 1]
-                gains[k], ffs[k] = K, kff[..., 0]
+            gains, ffs = self._backward(A, Bm, lz, lzz, lu, luu, mu)
             # Batched line search: every step size is one candidate row.
             L = alphas.shape[0]
             zt = z[:, None].expand(B, L, -1)

@@ -117,10 +117,10 @@ QUICK = {
     "n_pred": 8,
 }
 DEMO = {
-    "n_train": 6_000,
+    "n_train": 4_000,
     "n_eval_data": 1_000,
-    "epochs_base": 12,
-    "epochs_finetune": 6,
+    "epochs_base": 6,
+    "epochs_finetune": 3,
     "n_starts": 5,
     "eval_steps": 80,
     "n_pred": 16,
@@ -498,15 +498,14 @@ def run_sweep(
     todo = [(b, s) for s in seed_list for b in betas if (b, s) not in done]
     if protocol == "finetune":
         need = sorted({s for _, s in todo})
-        _map(
-            "run_base",
-            [{**common, "seed": s} for s in need],
-            backend,
-            workers,
-            "base models",
-            progress_bar,
-        )
-    specs = [{**common, "seed": s, "beta": b, "protocol": protocol} for b, s in todo]
+        # fewer tasks than workers (one seed): give each task the idle cores' threads
+        threads = max(1, cpus // max(1, min(workers, len(need))))
+        specs = [{**common, "seed": s, "threads": threads} for s in need]
+        _map("run_base", specs, backend, workers, "base models", progress_bar)
+    threads = max(1, cpus // max(1, min(workers, len(todo))))
+    specs = [
+        {**common, "seed": s, "beta": b, "protocol": protocol, "threads": threads} for b, s in todo
+    ]
     _map("run_cell", specs, backend, workers, f"sweep {env_id}", progress_bar)
 
     oracle_res = oracle_result(cfg, out, seed_list[0]) if oracle else None

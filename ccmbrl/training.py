@@ -1,4 +1,4 @@
-"""The one training loop: ``fit(model, dataset, plugins=[...])``, used by the agent, CLI and sweep."""
+"""The one training loop, ``fit(model, dataset, plugins=[...])``: agent, CLI and sweep use it."""
 
 from __future__ import annotations
 
@@ -31,13 +31,14 @@ def _field(dataset: Any, name: str) -> Any:
         value = dataset.get(name)
     if value is None:
         raise TypeError(
-            f"dataset {type(dataset).__name__} has no {name!r}: pass a ccmbrl.data.TransitionDataset"
+            f"dataset {type(dataset).__name__} has no {name!r}: "
+            "pass a ccmbrl.data.TransitionDataset"
         )
     return value
 
 
 def dataset_tensors(model: WorldModel, dataset: Any) -> dict[str, torch.Tensor]:
-    """Check ``dataset`` against ``model`` and return ``obs``, ``next_obs`` and model-space ``action``.
+    """Check ``dataset`` against ``model``; return ``obs``, ``next_obs``, model-space ``action``.
 
     Observations stay in their stored dtype (uint8: converted per batch inside the model).
 

@@ -143,6 +143,11 @@ class PixelObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         """
         obs, info = self.env.reset(seed=seed, options=options)
         state = self._true_state()
+        if self.renderer is not None and state is None:
+            raise TypeError(
+                f"{type(self.env.unwrapped).__name__} has no .state to draw from: use "
+                "renderer=None (its own render_mode='rgb_array' frames) for this env"
+            )
         if self.renderer is not None:
             self._obs[:] = self.renderer(state, self.size)
             obs = self._obs.copy()

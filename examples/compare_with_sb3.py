@@ -10,6 +10,7 @@ draws the logged ``rollout/ep_rew_mean`` curves from the TensorBoard event files
 from __future__ import annotations
 
 import argparse
+import json
 
 import torch
 
@@ -27,6 +28,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--planner-samples", type=int, default=None, help="MPC's CEM samples")
     parser.add_argument("--planner-iterations", type=int, default=None, help="MPC's CEM iterations")
+    parser.add_argument(
+        "--sb3-kwargs", type=json.loads, default=None, help='e.g. \'{"SAC": {"batch_size": 64}}\''
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest here)")
     parser.add_argument("--json", default=None, help="also write the table as JSON to this file")
     parser.add_argument("--figure", default=None, help="draw the ep_rew_mean curves to this image")
@@ -48,6 +52,7 @@ def main() -> None:
         seed=args.seed,
         n_eval_episodes=args.eval_episodes,
         mpc_kwargs={"planner_kwargs": planner_kwargs} if planner_kwargs else None,
+        sb3_kwargs=args.sb3_kwargs,
         progress_bar=args.progress_bar,
     )
     if args.json:

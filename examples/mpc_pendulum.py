@@ -23,6 +23,7 @@ def main() -> None:
     parser.add_argument("--timesteps", type=int, default=20_000)
     parser.add_argument("--beta", type=float, default=0.5, help="controllability weight")
     parser.add_argument("--planner", default="cem", choices=["random", "cem", "mppi", "ilqr"])
+    parser.add_argument("--eval-episodes", type=int, default=5)
     parser.add_argument("--log", default="runs")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest here)")
@@ -45,8 +46,9 @@ def main() -> None:
     agent.learn(total_timesteps=args.timesteps, progress_bar=True)
 
     eval_env = Monitor(gym.make("ccmbrl/PixelPendulum-v1"))
-    mean, std = evaluate_policy(agent, eval_env, n_eval_episodes=5, deterministic=True)
-    print(f"evaluation return: {mean:.1f} ± {std:.1f} over 5 episodes")
+    n = args.eval_episodes
+    mean, std = evaluate_policy(agent, eval_env, n_eval_episodes=n, deterministic=True)
+    print(f"evaluation return: {mean:.1f} ± {std:.1f} over {n} episodes")
 
     agent.save(args.save)
     loaded = MPCAgent.load(args.save, env=eval_env)

@@ -1,4 +1,4 @@
-"""ccmbrl.control: against numpy, gradcheck in float64, known controllable / uncontrollable pairs."""
+"""ccmbrl.control: against numpy, gradcheck in float64, (un)controllable pairs."""
 
 import numpy as np
 import pytest

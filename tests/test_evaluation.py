@@ -182,3 +182,11 @@ def test_strip_starts_follow_paper():
     # π/4 from the bottom in Gymnasium's convention (θ = 0 is up); cart-pole π/10 from the top
     assert ev.STRIP_STARTS["Pendulum-v1"] == pytest.approx((math.pi - math.pi / 4, 0.0))
     assert ev.STRIP_STARTS["CartPole-v1"][2] == pytest.approx(math.pi / 10)
+
+
+def test_prediction_error_survives_a_diverging_model(pendulum):
+    torch.manual_seed(0)
+    model = E2C.for_env(pendulum).eval()
+    model.transition = lambda z, a: z * float("inf")  # open loop blows up to inf/NaN
+    res = ev.prediction_error(model, pendulum, k_max=2, n_trajectories=2, seed=0)
+    assert res["pred_error_2"] == pytest.approx(math.log(2), rel=1e-3)  # NaN → uninformative 0.5

@@ -1,11 +1,11 @@
-"""ccmbrl.losses: ControllabilityLoss values, both criteria and Jacobian sources, auto-β, bad input."""
+"""ccmbrl.losses: ControllabilityLoss, both criteria and Jacobian sources, auto-β."""
 
 import pytest
 import torch
 
 from ccmbrl.control import log_det_gramian, log_min_eig_gramian
 from ccmbrl.losses import ControllabilityLoss, controllability_metrics
-from ccmbrl.models import MODELS, E2C, WorldModel
+from ccmbrl.models import E2C, MODELS, WorldModel
 
 SMALL = (2, 16, 16)
 

@@ -42,7 +42,10 @@ def test_registry_has_both_models():
 
 
 @pytest.mark.parametrize("name", sorted(MODELS))
-@pytest.mark.parametrize("obs_shape,arch,n", [((2, 48, 48), "pendulum", 2), ((2, 80, 80), "cartpole", 4), ((3, 20, 28), "generic", 4)])
+@pytest.mark.parametrize(
+    "obs_shape,arch,n",
+    [((2, 48, 48), "pendulum", 2), ((2, 80, 80), "cartpole", 4), ((3, 20, 28), "generic", 4)],
+)
 def test_interface_shapes_and_presets(name, obs_shape, arch, n):
     torch.manual_seed(0)
     model = MODELS[name](obs_shape, 1)

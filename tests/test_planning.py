@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch import nn
 
-from ccmbrl.models.base import WorldModel, space_action_dim
+from ccmbrl.models.base import WorldModel, space_action_dim, to_model_action
 from ccmbrl.planning import (
     CEM,
     ILQR,
@@ -164,8 +164,6 @@ def drive(planner, model, z0, goal, space, steps, Q=1.0, R=0.001):
     cost = QuadraticCost(goal, Q=Q, R=R)
     z = torch.as_tensor(z0, dtype=torch.float32)[None]
     planner.reset()
-    from ccmbrl.models.base import to_model_action
-
     for _ in range(steps):
         a = planner.plan(model, z, cost, space)
         z = model.transition(z, to_model_action(space, a))
@@ -355,3 +353,12 @@ def test_goals_and_horizons():
         goal_state_for("MountainCar-v0")
     with pytest.raises(ValueError, match="dt"):
         default_horizon("Pendulum-v1", 0.0)
+
+
+def test_quadratic_cost_is_a_module_with_state():
+    cost = QuadraticCost(np.zeros(2), Q=[1.0, 2.0], R=0.5)
+    assert set(cost.state_dict()) == {"goal", "Q", "R"}
+    clone = QuadraticCost(np.ones(2), Q=[0.0, 0.0], R=0.0)  # same shapes, other values
+    clone.load_state_dict(cost.state_dict())
+    z, a = torch.randn(1, 2, 3, 2), torch.randn(1, 2, 3, 1)
+    torch.testing.assert_close(clone(z, a), cost(z, a))

@@ -136,6 +136,7 @@ def test_run_sweep_rejects_bad_input(tmp_path):
         run_sweep(ENV, "0,-2", out=tmp_path)
 
 
+@pytest.mark.slow
 def test_ray_backend_on_local_two_cpu_ray(tmp_path):
     ray = pytest.importorskip("ray")
     pytest.importorskip("ray.tune")

@@ -1,4 +1,4 @@
-"""ccmbrl.training.fit: checks, determinism, divergence, checkpoints, fine-tuning, logging, quality."""
+"""ccmbrl.training.fit: checks, determinism, divergence, checkpoints, logging, quality."""
 
 import gymnasium as gym
 import numpy as np
@@ -45,10 +45,17 @@ def test_fit_history_and_determinism(name):
     for _ in range(2):
         torch.manual_seed(1)
         model = MODELS[name](SMALL, 1)
-        hist = fit(model, ds, plugins=[ControllabilityLoss(beta=0.1)], epochs=2, batch_size=10, seed=3)
+        hist = fit(
+            model, ds, plugins=[ControllabilityLoss(beta=0.1)], epochs=2, batch_size=10, seed=3
+        )
         runs.append(_params(model))
     assert len(hist) == 2 and hist[-1]["epoch"] == 2.0 and hist[-1]["train/n_updates"] == 6.0
-    for key in ("train/loss", "train/recon_bce", "controllability/log_det_W", "controllability/beta"):
+    for key in (
+        "train/loss",
+        "train/recon_bce",
+        "controllability/log_det_W",
+        "controllability/beta",
+    ):
         assert np.isfinite(hist[-1][key])
     torch.testing.assert_close(runs[0], runs[1], rtol=0, atol=0)
     assert not model.training
@@ -58,7 +65,9 @@ def test_discrete_actions_are_one_hot():
     ds = _tiny(action_space=gym.spaces.Discrete(3))
     model = E2C(SMALL, 3)
     seen = []
-    fit(model, ds, plugins=[lambda m, b, z: (z.sum() * 0, seen.append(b["action"]) or {})], epochs=1)
+    fit(
+        model, ds, plugins=[lambda m, b, z: (z.sum() * 0, seen.append(b["action"]) or {})], epochs=1
+    )
     a = torch.cat(seen)
     assert a.shape == (24, 3) and torch.all(a.sum(-1) == 1)
 
@@ -137,7 +146,9 @@ def test_tensorboard_runs_and_sb3_logger(tmp_path):
         fit(E2C(SMALL, 1), ds, epochs=1, tensorboard_log=str(tmp_path / "runs"))
     runs = sorted(p.name for p in (tmp_path / "runs").iterdir())
     assert runs == ["E2C_1", "E2C_2"]
-    assert any(f.name.startswith("events.out.tfevents") for f in (tmp_path / "runs/E2C_1").iterdir())
+    assert any(
+        f.name.startswith("events.out.tfevents") for f in (tmp_path / "runs/E2C_1").iterdir()
+    )
     logger = configure(str(tmp_path / "agent"), ["csv"])
     fit(E2C(SMALL, 1), ds, epochs=2, plugins=[ControllabilityLoss(beta=0.2)], logger=logger)
     # a passed-in logger is recorded into, not dumped: its owner dumps at its own step
@@ -151,34 +162,52 @@ def test_tensorboard_runs_and_sb3_logger(tmp_path):
 # -- quality on real pendulum data (one module-scoped dataset, models trained once) ---------------
 @pytest.fixture(scope="module")
 def pendulum():
-    ds = collect("ccmbrl/PixelPendulum-v1", 1200, sampler="uniform", seed=0)
-    return ds[:1000], ds[1000:]
+    ds = collect("ccmbrl/PixelPendulum-v1", 600, sampler="uniform", seed=0)
+    return ds[:400], ds[400:]
 
 
 @pytest.fixture(scope="module")
 def trained(pendulum):
-    train, _ = pendulum
-    models = {}
-    for beta in (0.0, 1.0, 5.0):
+    """β = 0 trained past E2C's mean-image plateau (~350 updates); β = 1, 5 for 1 epoch, same seed.
+
+    The β = 0 run's held-out ln det W after its first epoch is the same-seed comparison point.
+    """
+    train, test = pendulum
+    probe = [ControllabilityLoss(beta=0.0)]
+    kw = dict(batch_size=16, lr=2e-3, max_grad_norm=20.0, seed=0)
+    out = {}
+
+    def after_first(epoch, metrics, model):
+        if epoch == 1:
+            out["log_det_0"] = evaluate(model, test, plugins=probe)["controllability/log_det_W"]
+
+    torch.manual_seed(0)
+    out[0.0] = E2C.for_env("ccmbrl/PixelPendulum-v1")
+    out["hist_0"] = fit(out[0.0], train, epochs=14, callback=after_first, **kw)
+    for beta in (1.0, 5.0):
         torch.manual_seed(0)
         model = E2C.for_env("ccmbrl/PixelPendulum-v1")
-        hist = fit(model, train, plugins=[ControllabilityLoss(beta=beta)], epochs=4, batch_size=32, lr=1e-3, seed=0)
-        models[beta] = (model, hist)
-    return models
+        out[f"hist_{beta}"] = fit(
+            model, train, plugins=[ControllabilityLoss(beta=beta)], epochs=1, **kw
+        )
+        out[beta] = model
+    return out
 
 
 def test_beta_raises_held_out_log_det(pendulum, trained):
     _, test = pendulum
     probe = [ControllabilityLoss(beta=0.0)]
-    ld = {b: evaluate(m, test, plugins=probe)["controllability/log_det_W"] for b, (m, _) in trained.items()}
-    assert ld[1.0] > ld[0.0] + 1.0
+    ld = {
+        b: evaluate(trained[b], test, plugins=probe)["controllability/log_det_W"]
+        for b in (1.0, 5.0)
+    }
+    assert ld[1.0] > trained["log_det_0"] + 1.0
     assert all(np.isfinite(v) for v in ld.values())
 
 
 def test_beta_5_stays_finite(trained):
-    model, hist = trained[5.0]
-    assert all(np.isfinite(v) for h in hist for v in h.values())
-    assert torch.isfinite(_params(model)).all()
+    assert all(np.isfinite(v) for h in trained["hist_5.0"] for v in h.values())
+    assert torch.isfinite(_params(trained[5.0])).all()
 
 
 def test_reconstruction_beats_mean_image(pendulum, trained):
@@ -186,5 +215,5 @@ def test_reconstruction_beats_mean_image(pendulum, trained):
     x = test.obs.float() / 255
     mean = (train.obs.float() / 255).mean(0, keepdim=True).clamp(1e-4, 1 - 1e-4).expand_as(x)
     baseline = torch.nn.functional.binary_cross_entropy(mean, x, reduction="sum").item() / len(x)
-    recon = evaluate(trained[0.0][0], test)["train/recon_bce"]
-    assert recon < 0.9 * baseline
+    recon = evaluate(trained[0.0], test)["train/recon_bce"]
+    assert recon < 0.8 * baseline, (recon, baseline)

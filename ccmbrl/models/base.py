@@ -67,7 +67,8 @@ def space_action_dim(space: gym.Space) -> int:
     if isinstance(space, gym.spaces.Discrete):
         return int(space.n)
     raise TypeError(
-        f"action space {space!r} is not supported: use a gymnasium.spaces.Box or Discrete action space"
+        f"action space {space!r} is not supported: "
+        "use a gymnasium.spaces.Box or Discrete action space"
     )
 
 
@@ -92,7 +93,8 @@ def to_model_action(
         a = a.reshape(*a.shape[: a.dim() - len(space.shape)], -1)
         return (2.0 * (a - low) / (high - low) - 1.0).clamp(-1.0, 1.0)
     raise TypeError(
-        f"action space {space!r} is not supported: use a gymnasium.spaces.Box or Discrete action space"
+        f"action space {space!r} is not supported: "
+        "use a gymnasium.spaces.Box or Discrete action space"
     )
 
 
@@ -112,7 +114,8 @@ def from_model_action(space: gym.Space, action: torch.Tensor) -> np.ndarray:
         env_a = low + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (high - low)
         return env_a.reshape(*a.shape[:-1], *space.shape).numpy().astype(space.dtype)
     raise TypeError(
-        f"action space {space!r} is not supported: use a gymnasium.spaces.Box or Discrete action space"
+        f"action space {space!r} is not supported: "
+        "use a gymnasium.spaces.Box or Discrete action space"
     )
 
 
@@ -139,7 +142,8 @@ class WorldModel(nn.Module):
             )
         if int(action_dim) <= 0 or int(latent_dim) <= 0:
             raise ValueError(
-                f"action_dim={action_dim} and latent_dim={latent_dim} must both be positive integers"
+                f"action_dim={action_dim} and latent_dim={latent_dim} "
+                "must both be positive integers"
             )
         self.obs_shape = obs_shape
         self.action_dim = int(action_dim)

@@ -1,4 +1,4 @@
-"""Embed to Control (Watter et al. 2015) with the paper's architectures and both transition forms."""
+"""Embed to Control (Watter et al. 2015): the paper's architectures, both transition forms."""
 
 from __future__ import annotations
 
@@ -156,7 +156,7 @@ class E2C(WorldModel):
         return (A @ z.unsqueeze(-1) + B @ a.unsqueeze(-1)).squeeze(-1) + o
 
     def linearize(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(A, B)`` at ``(z, a)``: the explicit heads (``jacobian="model"``) or autograd Jacobians.
+        """``(A, B)`` at ``(z, a)``: the heads (``jacobian="model"``) or autograd Jacobians.
 
         :param z: latents ``(..., n)``
         :param a: model-space actions ``(..., m)``

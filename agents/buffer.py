@@ -1,0 +1,143 @@
+"""The agent's replay buffer: torchrl's TensorDictReplayBuffer on memory-mapped storage.
+
+Transitions are stored in the ``TransitionDataset`` layout (uint8 observations, raw env actions),
+so the buffer's content is handed to ``ccmbrl.training.fit`` as a dataset of memmap views.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from tensordict import TensorDict
+from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+
+from ccmbrl.data import TransitionDataset
+
+__all__ = ["add_dataset", "as_dataset", "make_replay_buffer", "transitions"]
+
+
+def make_replay_buffer(buffer_size: int, batch_size: int) -> tuple[TensorDictReplayBuffer, str]:
+    """A replay buffer memory-mapped in a new temporary folder (the caller removes the folder).
+
+    :param buffer_size: capacity in transitions (the files are allocated on the first write)
+    :param batch_size: the buffer's default sample size
+    :return: ``(buffer, folder)``
+    """
+    folder = tempfile.mkdtemp(prefix="ccmbrl_mpc_buffer_")
+    storage = LazyMemmapStorage(int(buffer_size), scratch_dir=folder)
+    return TensorDictReplayBuffer(storage=storage, batch_size=int(batch_size)), folder
+
+
+def transitions(
+    observation_space: spaces.Box,
+    action_space: spaces.Space,
+    obs: Any,
+    action: Any,
+    next_obs: Any,
+    reward: Any,
+    terminated: Any,
+) -> TensorDict:
+    """A batch of transitions in the buffer's layout (raw env actions, as in datasets).
+
+    :param observation_space: the env's observation space (its shape and dtype are used)
+    :param action_space: the env's action space (Discrete: int64 ``(N,)``, Box: float32)
+    :param obs: observations ``(N, *obs_shape)``
+    :param action: env actions
+    :param next_obs: next observations ``(N, *obs_shape)``
+    :param reward: rewards ``(N,)``
+    :param terminated: termination flags ``(N,)`` (not time-limit truncation)
+    :return: a TensorDict of batch size ``[N]``
+    """
+    if isinstance(action_space, spaces.Discrete):
+        action = torch.as_tensor(np.asarray(action), dtype=torch.int64).reshape(-1)
+    else:
+        action = torch.as_tensor(np.asarray(action), dtype=torch.float32)
+        action = action.reshape(-1, *action_space.shape)
+    n, shape = action.shape[0], observation_space.shape
+    return TensorDict(
+        obs=torch.as_tensor(np.asarray(obs), dtype=torch.uint8).reshape(n, *shape),
+        action=action,
+        next_obs=torch.as_tensor(np.asarray(next_obs), dtype=torch.uint8).reshape(n, *shape),
+        reward=torch.as_tensor(np.asarray(reward), dtype=torch.float32).reshape(n),
+        terminated=torch.as_tensor(np.asarray(terminated), dtype=torch.bool).reshape(n),
+        batch_size=[n],
+    )
+
+
+def add_dataset(
+    buffer: TensorDictReplayBuffer,
+    dataset: TransitionDataset,
+    observation_space: spaces.Box,
+    action_space: spaces.Space,
+    chunk: int = 4096,
+) -> None:
+    """Copy an offline dataset of the same env into the buffer.
+
+    :param buffer: the replay buffer
+    :param dataset: a ``TransitionDataset`` collected on the agent's env
+    :param observation_space: the agent's observation space
+    :param action_space: the agent's action space
+    :param chunk: transitions copied at a time (keeps the peak memory small)
+    """
+    if tuple(dataset.obs.shape[1:]) != tuple(observation_space.shape):
+        raise ValueError(
+            f"dataset observations of shape {tuple(dataset.obs.shape[1:])} do not match the "
+            f"env's {observation_space.shape}: collect the dataset on this env"
+        )
+    if dataset.action_space != action_space:
+        raise ValueError(
+            f"dataset action space {dataset.action_space} does not match the env's "
+            f"{action_space}: collect the dataset on this env"
+        )
+    n = len(dataset)
+    reward = dataset.reward if dataset.reward is not None else torch.zeros(n)
+    done = dataset.terminated if dataset.terminated is not None else torch.zeros(n, dtype=bool)
+    for i in range(0, n, chunk):
+        j = min(n, i + chunk)
+        buffer.extend(
+            transitions(
+                observation_space,
+                action_space,
+                dataset.obs[i:j],
+                dataset.action[i:j],
+                dataset.next_obs[i:j],
+                reward[i:j],
+                done[i:j],
+            )
+        )
+
+
+def as_dataset(
+    buffer: TensorDictReplayBuffer,
+    observation_space: spaces.Box,
+    action_space: spaces.Space,
+    env_id: str | None = None,
+) -> TransitionDataset:
+    """The buffer's content as a ``TransitionDataset`` of memmap views (nothing is copied).
+
+    :param buffer: the replay buffer
+    :param observation_space: the agent's observation space
+    :param action_space: the agent's action space
+    :param env_id: recorded in the dataset
+    :return: every transition stored so far (all of them once the buffer is full)
+    """
+    n = len(buffer)
+    if n == 0:
+        raise ValueError("the replay buffer is empty: step the env (learn) or pass dataset=...")
+    # slicing a memmap TensorDict gives views into the files; torchrl exposes no public view
+    td = buffer.storage._storage[:n]
+    return TransitionDataset.from_tensors(
+        obs=td["obs"],
+        action=td["action"],
+        next_obs=td["next_obs"],
+        reward=td["reward"],
+        terminated=td["terminated"],
+        observation_space=observation_space,
+        action_space=action_space,
+        env_id=env_id,
+        meta={"source": "MPCAgent.replay_buffer"},
+    )
