@@ -13,9 +13,6 @@ from typing import Any, ClassVar, TypeVar
 import gymnasium as gym
 import numpy as np
 import torch
-from ccmbrl.agents.buffer import add_dataset, as_dataset, make_replay_buffer, transitions
-from ccmbrl.agents.policy import MPCPolicy
-from ccmbrl.envs import base_env_id, reset_to_state
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
@@ -24,7 +21,10 @@ from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from torchrl.data import TensorDictReplayBuffer
 
+from ccmbrl.agents.buffer import add_dataset, as_dataset, make_replay_buffer, transitions
+from ccmbrl.agents.policy import MPCPolicy
 from ccmbrl.data import TransitionDataset
+from ccmbrl.envs import base_env_id, reset_to_state
 from ccmbrl.losses import ControllabilityLoss
 from ccmbrl.models import MODELS
 from ccmbrl.models.base import WorldModel, space_action_dim

@@ -22,10 +22,10 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-from ccmbrl.envs import PixelObservation, get_state_sampler, reset_to_state
 
 import ccmbrl
 from ccmbrl.data import TransitionDataset, collect
+from ccmbrl.envs import PixelObservation, get_state_sampler, reset_to_state
 
 RESULTS = Path(__file__).resolve().parent / "results"
 TARGET_S = 1.0

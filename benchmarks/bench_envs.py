@@ -20,9 +20,9 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
-from ccmbrl.envs import BUILTIN_PIXEL_ENVS, PixelObservation, get_state_sampler, render_states
 
 import ccmbrl
+from ccmbrl.envs import BUILTIN_PIXEL_ENVS, PixelObservation, get_state_sampler, render_states
 
 RESULTS = Path(__file__).resolve().parent / "results"
 TARGET_SPEEDUP = 100.0

@@ -7,7 +7,10 @@ architecture; the figure is the median over repeats.
 What fit() does differently from the naive step: observations stay uint8 and are converted per
 batch inside the model (the naive step keeps a float32 copy of the dataset, 4× the memory), one
 encoder and one decoder pass over o_t and o_{t+1} together (inside E2C.loss, so both benefit), and
-Adam's foreach update.
+Adam's foreach update, and channels_last conv stacks (``ccmbrl.models.nets.CHANNELS_LAST``; the
+naive step gets them too since it uses the same model, so ``fit_contiguous_samples_per_s`` times
+fit with them switched off). torch.compile was tried and not kept: about 7% faster per step here,
+with graph breaks at the ``.item()`` logging calls and ~6 s of compilation per model.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from pathlib import Path
 import torch
 
 from ccmbrl.data import collect
-from ccmbrl.models import E2C, to_model_action
+from ccmbrl.models import E2C, nets, to_model_action
 from ccmbrl.training import fit
 
 
@@ -65,10 +68,13 @@ def main() -> None:
     batch_size, repeats = 256, (1 if args.quick else 3)
     n = batch_size * (2 if args.quick else 8)
     ds = collect("ccmbrl/PixelPendulum-v1", n, sampler="uniform", seed=0)
-    naive, fast = [], []
+    naive, fast, contiguous = [], [], []
     for _ in range(repeats):
         naive.append(naive_samples_per_s(ds, batch_size, n // batch_size))
         fast.append(fit_samples_per_s(ds, batch_size))
+        nets.CHANNELS_LAST = False
+        contiguous.append(fit_samples_per_s(ds, batch_size))
+        nets.CHANNELS_LAST = True
     result = {
         "batch_size": batch_size,
         "transitions": n,
@@ -76,8 +82,12 @@ def main() -> None:
         "threads": torch.get_num_threads(),
         "naive_samples_per_s": statistics.median(naive),
         "fit_samples_per_s": statistics.median(fast),
+        "fit_contiguous_samples_per_s": statistics.median(contiguous),
     }
     result["ratio"] = result["fit_samples_per_s"] / result["naive_samples_per_s"]
+    result["channels_last_gain"] = (
+        result["fit_samples_per_s"] / result["fit_contiguous_samples_per_s"]
+    )
     print(json.dumps(result, indent=1))
     out = Path(__file__).parent / "results" / "training.json"
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -8,6 +8,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+
 from ccmbrl.envs.renderers import _check_size, get_renderer
 from ccmbrl.envs.wrappers import PixelObservation, _check_frames
 

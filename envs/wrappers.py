@@ -7,13 +7,14 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from ccmbrl.envs.renderers import _check_size, get_renderer, render_batch
 from gymnasium.wrappers import (
     AddRenderObservation,
     FrameStackObservation,
     GrayscaleObservation,
     ResizeObservation,
 )
+
+from ccmbrl.envs.renderers import _check_size, get_renderer, render_batch
 
 
 def _check_frames(frames: Any) -> int:

@@ -10,11 +10,11 @@ import argparse
 
 import gymnasium as gym
 import torch
-from ccmbrl.agents import MPCAgent
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
 import ccmbrl  # noqa: F401  (registers ccmbrl/PixelPendulum-v1)
+from ccmbrl.agents import MPCAgent
 
 
 def main() -> None:

@@ -12,8 +12,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from ccmbrl.agents import MPCAgent, MPCPolicy
-from ccmbrl.envs import reset_to_state
 from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
@@ -21,6 +19,8 @@ from stable_baselines3.common.monitor import Monitor
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import ccmbrl  # noqa: F401
+from ccmbrl.agents import MPCAgent, MPCPolicy
+from ccmbrl.envs import reset_to_state
 from ccmbrl.losses import ControllabilityLoss
 from ccmbrl.models import E2C, MODELS
 

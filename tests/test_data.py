@@ -8,7 +8,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from ccmbrl.envs import BUILTIN_PIXEL_ENVS, RENDERERS, register_pixel_env
 from tensordict import TensorDict
 from tensordict.memmap import MemoryMappedTensor
 
@@ -20,6 +19,7 @@ from ccmbrl.data import (
     space_from_json,
     space_to_json,
 )
+from ccmbrl.envs import BUILTIN_PIXEL_ENVS, RENDERERS, register_pixel_env
 
 IDS = list(BUILTIN_PIXEL_ENVS)
 

@@ -8,6 +8,9 @@ import cv2
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
+
+import ccmbrl  # noqa: F401  (registers the ids)
 from ccmbrl.envs import (
     BUILTIN_PIXEL_ENVS,
     RENDERERS,
@@ -20,9 +23,6 @@ from ccmbrl.envs import (
     reset_to_state,
 )
 from ccmbrl.envs.dynamics import step_states
-from gymnasium.utils.env_checker import check_env
-
-import ccmbrl  # noqa: F401  (registers the ids)
 
 IDS = list(BUILTIN_PIXEL_ENVS)
 BASES = [base for base, _ in BUILTIN_PIXEL_ENVS.values()]

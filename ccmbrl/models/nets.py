@@ -7,6 +7,12 @@ import math
 import torch
 from torch import nn
 
+#: Use channels_last memory format in the conv stacks: oneDNN's faster kernels on CPU (measured in
+#: benchmarks/bench_training.py, which also times the contiguous format by switching this off).
+CHANNELS_LAST = True
+
+_FORMAT = lambda: torch.channels_last if CHANNELS_LAST else torch.contiguous_format  # noqa: E731
+
 #: Architecture names accepted by the models; ``"auto"`` picks one from the observation shape.
 ARCHITECTURES = ("auto", "pendulum", "cartpole", "generic")
 
@@ -76,10 +82,11 @@ class ConvEncoder(nn.Module):
             nn.ReLU(),
             nn.Linear(hidden, out_dim),
         )
+        self.to(memory_format=_FORMAT())  # see CHANNELS_LAST
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """:param x: ``(B, F, H, W)`` floats; :return: ``(B, out_dim)``"""
-        return self.net(x)
+        return self.net(x.contiguous(memory_format=_FORMAT()))
 
 
 class ConvDecoder(nn.Module):
@@ -131,7 +138,9 @@ class ConvDecoder(nn.Module):
             nn.Linear(latent_dim, hidden), nn.ReLU(), nn.Linear(hidden, c * h * w), nn.ReLU()
         )
         self.net = nn.Sequential(*layers)
+        self.to(memory_format=_FORMAT())  # see CHANNELS_LAST
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         """:param z: ``(B, n)``; :return: logits ``(B, F, H, W)``"""
-        return self.net(self.fc(z).reshape(z.shape[0], *self.feature_shape))
+        x = self.fc(z).reshape(z.shape[0], *self.feature_shape)
+        return self.net(x.contiguous(memory_format=_FORMAT())).contiguous()
