@@ -283,6 +283,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         "epochs_finetune": args.epochs_finetune,
         "n_starts": args.starts,
         "eval_steps": args.steps,
+        "batch_size": args.batch_size,
+        "lr": args.lr,
     }
     if args.env_kwarg is not None:
         overrides["env_kwargs"] = parse_env_kwargs(args.env_kwarg, env_id)
@@ -404,6 +406,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--n-train", type=int, help="training transitions per seed")
     sp.add_argument("--epochs-base", type=int, help="epochs of the β = 0 base model")
     sp.add_argument("--epochs-finetune", type=int, help="epochs of each fine-tuned model")
+    sp.add_argument("--batch-size", type=int, help="minibatch size (default: the preset's)")
+    sp.add_argument("--lr", type=float, help="Adam learning rate (default: the preset's)")
     sp.add_argument("--starts", type=int, help="MPC start states per model")
     sp.add_argument("--steps", type=int, help="MPC steps per episode")
     sp.add_argument("--no-oracle", action="store_true", help="skip the StateOracle reference")

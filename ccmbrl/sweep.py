@@ -93,6 +93,11 @@ PRESETS: dict[str, SweepConfig] = {
     "ccmbrl/PixelPendulum-v1": SweepConfig(
         "ccmbrl/PixelPendulum-v1",
         env_kwargs={"dt": 0.1},
+        # batch 32 / lr 2e-3 instead of the appendix's 256 / 3e-4: E2C sits on the mean image for
+        # ~500 updates before it places the rod, and a 2-core budget cannot pay for 256-batches
+        # (measured: bs 32 leaves that plateau at epoch 4 of 5,000 transitions; bs 256 had not)
+        batch_size=32,
+        lr=2e-3,
         planner_kwargs={"num_samples": 200, "iterations": 4},
     ),
     "ccmbrl/PixelCartPole-v1": SweepConfig(
@@ -117,9 +122,9 @@ QUICK = {
     "n_pred": 8,
 }
 DEMO = {
-    "n_train": 4_000,
+    "n_train": 5_000,
     "n_eval_data": 1_000,
-    "epochs_base": 6,
+    "epochs_base": 8,
     "epochs_finetune": 3,
     "n_starts": 5,
     "eval_steps": 80,
