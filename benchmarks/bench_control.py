@@ -59,7 +59,9 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(2)
     torch.manual_seed(0)
-    n_data, epochs = (1_000, 1) if args.quick else (15_000, 15)
+    # batch 32 / lr 2e-3 as the pendulum sweep preset (ccmbrl.sweep.PRESETS): E2C leaves its
+    # mean-image plateau within this budget only with small batches
+    n_data, epochs = (1_000, 1) if args.quick else (10_000, 10)
     n_starts, steps = (1, 20) if args.quick else (10, 100)
 
     env = gym.make(ENV_ID, dt=0.1)
@@ -68,7 +70,9 @@ def main() -> None:
     ds = collect(env, n_data, seed=0)
     model = E2C.for_env(env)
     plugins = [ControllabilityLoss(beta=args.beta)] if args.beta > 0 else []
-    fit(model, ds, plugins=plugins, epochs=epochs, seed=0, progress_bar=True)
+    fit(
+        model, ds, plugins=plugins, epochs=epochs, batch_size=32, lr=2e-3, seed=0, progress_bar=True
+    )
     model.eval()
     train_s = time.perf_counter() - t0
 
@@ -107,6 +111,8 @@ def main() -> None:
         "budget": {
             "transitions": n_data,
             "epochs": epochs,
+            "batch_size": 32,
+            "lr": 2e-3,
             "beta": args.beta,
             "train_seconds": train_s,
             "n_starts": n_starts,

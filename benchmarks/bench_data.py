@@ -11,7 +11,6 @@ Figures are medians over repeats. Writes benchmarks/results/data.json.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -22,12 +21,12 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+from _common import write_result
 
 import ccmbrl
 from ccmbrl.data import TransitionDataset, collect
 from ccmbrl.envs import PixelObservation, get_state_sampler, reset_to_state
 
-RESULTS = Path(__file__).resolve().parent / "results"
 TARGET_S = 1.0
 
 
@@ -122,10 +121,7 @@ def main() -> None:
             dict(name="collect speedup vs gym chain loop", value=t_naive / t_collect, unit="x"),
         ],
     }
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    tmp_json = RESULTS / ".data.json.tmp"
-    tmp_json.write_text(json.dumps(out, indent=1))
-    tmp_json.replace(RESULTS / "data.json")
+    write_result("data", out)
 
 
 if __name__ == "__main__":

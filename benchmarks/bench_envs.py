@@ -9,22 +9,20 @@ repeats. Writes benchmarks/results/envs.json.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
+from _common import write_result
 
 import ccmbrl
 from ccmbrl.envs import BUILTIN_PIXEL_ENVS, PixelObservation, get_state_sampler, render_states
 
-RESULTS = Path(__file__).resolve().parent / "results"
 TARGET_SPEEDUP = 100.0
 
 
@@ -113,10 +111,7 @@ def main() -> None:
             for r in rows
         ],
     }
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    tmp = RESULTS / ".envs.json.tmp"
-    tmp.write_text(json.dumps(out, indent=1))
-    tmp.replace(RESULTS / "envs.json")
+    write_result("envs", out)
 
 
 if __name__ == "__main__":

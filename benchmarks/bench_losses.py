@@ -11,9 +11,9 @@ import argparse
 import json
 import statistics
 import time
-from pathlib import Path
 
 import torch
+from _common import write_result
 
 from ccmbrl.losses import ControllabilityLoss
 from ccmbrl.models import E2C
@@ -69,11 +69,7 @@ def main() -> None:
         if k != "none":
             result[f"{k}_overhead"] = result[f"{k}_step_s"] / base - 1.0
     print(json.dumps(result, indent=1))
-    out = Path(__file__).parent / "results" / "losses.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    tmp.replace(out)
+    write_result("losses", result)
 
 
 if __name__ == "__main__":

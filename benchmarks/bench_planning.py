@@ -13,18 +13,16 @@ than torchrl and ≤ 10 ms/action. Writes benchmarks/results/planning.json.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
 import sys
-import tempfile
 import time
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
+from _common import write_result
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
@@ -42,7 +40,6 @@ from ccmbrl.planning import (
     make_planner,
 )
 
-RESULTS = Path(__file__).resolve().parent / "results"
 ENV_ID = "ccmbrl/PixelPendulum-v1"
 SAMPLES, HORIZON, ITERATIONS, ELITES = 500, 10, 5, 50
 TARGET_SPEEDUP, TARGET_MS = 3.0, 10.0
@@ -268,12 +265,7 @@ def main() -> None:
             "ms_met": ok_ms,
         },  # fmt: skip
     }
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=RESULTS, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(out, f, indent=2)
-    os.replace(tmp, RESULTS / "planning.json")
-    print(f"wrote {RESULTS / 'planning.json'}")
+    print(f"wrote {write_result('planning', out, indent=2)}")
 
 
 if __name__ == "__main__":

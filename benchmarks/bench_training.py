@@ -19,9 +19,9 @@ import argparse
 import json
 import statistics
 import time
-from pathlib import Path
 
 import torch
+from _common import write_result
 
 from ccmbrl.data import collect
 from ccmbrl.models import E2C, nets, to_model_action
@@ -89,11 +89,7 @@ def main() -> None:
         result["fit_samples_per_s"] / result["fit_contiguous_samples_per_s"]
     )
     print(json.dumps(result, indent=1))
-    out = Path(__file__).parent / "results" / "training.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    tmp.replace(out)
+    write_result("training", result)
 
 
 if __name__ == "__main__":

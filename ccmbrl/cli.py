@@ -113,9 +113,11 @@ def _betas(text: str) -> list[float]:
         raise CLIError(f"--betas {text!r}: {err}") from None
 
 
-def _make_env(env_id: str, env_kwargs: dict[str, Any]):
+def _make_env(env_id: str, items: Sequence[str] | None):
+    """The env for ``--env`` and its ``--env-kwarg`` items (see :func:`parse_env_kwargs`)."""
     import gymnasium as gym
 
+    env_kwargs = parse_env_kwargs(items, env_id)
     try:
         return gym.make(env_id, **env_kwargs)
     except TypeError as err:
@@ -123,9 +125,13 @@ def _make_env(env_id: str, env_kwargs: dict[str, Any]):
 
 
 # -- subcommands -------------------------------------------------------------------------------
-def _print_sweep(result: dict, out: Path, quiet: bool) -> None:
-    from ccmbrl.sweep import summary_table
+def _sweep(args: argparse.Namespace, env_id: str, betas: list[float], out: Path, **kwargs) -> int:
+    """Run :func:`ccmbrl.sweep.run_sweep` with the shared flags, then print its summary."""
+    from ccmbrl.sweep import run_sweep, summary_table
 
+    result = run_sweep(
+        env_id, betas, out=out, workers=args.workers, progress_bar=not args.quiet, **kwargs
+    )
     print(summary_table(result["summary"]))
     oracle = result.get("oracle")
     if oracle:
@@ -137,11 +143,12 @@ def _print_sweep(result: dict, out: Path, quiet: bool) -> None:
     for name, path in sorted(result["paths"].items()):
         print(f"  {name:8s} {path}")
     print(f"  runs     {out / 'runs'}   (tensorboard --logdir {out / 'runs'})")
+    return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """``ccmbrl demo``: β = 0 vs β = 0.5 on the pendulum at a small budget."""
-    from ccmbrl.sweep import DEMO, make_config, run_sweep
+    from ccmbrl.sweep import DEMO, make_config
 
     out = check_out_dir(args.out)
     cfg = make_config(DEMO_ENV, **DEMO)
@@ -151,18 +158,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             f"({cfg.n_train} transitions, {cfg.epochs_base}+{cfg.epochs_finetune} epochs), "
             f"MPC from {cfg.n_starts} hanging starts; results in {out}/"
         )
-    result = run_sweep(
-        DEMO_ENV,
-        [0.0, 0.5],
-        seeds=1,
-        protocol="finetune",
-        out=out,
-        workers=args.workers,
-        config=cfg,
-        progress_bar=not args.quiet,
-    )
-    _print_sweep(result, out, args.quiet)
-    return 0
+    return _sweep(args, DEMO_ENV, [0.0, 0.5], out, seeds=1, protocol="finetune", config=cfg)
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
@@ -171,7 +167,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
     env_id = check_env_id(args.env)
     out = check_out_file(args.out)
-    env = _make_env(env_id, parse_env_kwargs(args.env_kwarg, env_id))
+    env = _make_env(env_id, args.env_kwarg)
     ds = collect(env, args.n, sampler=args.sampler, seed=args.seed, progress_bar=not args.quiet)
     env.close()
     path = ds.save(out)
@@ -192,7 +188,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     out = check_out_file(args.out)
     if args.beta < 0 or not math.isfinite(args.beta):
         raise CLIError(f"--beta {args.beta} must be a finite number ≥ 0")
-    env = _make_env(env_id, parse_env_kwargs(args.env_kwarg, env_id))
+    env = _make_env(env_id, args.env_kwarg)
     if args.data:
         if not Path(args.data).exists():
             raise CLIError(f"--data {args.data!r} does not exist: run `ccmbrl collect` first")
@@ -229,7 +225,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from ccmbrl.planning import StateOracle, make_planner
 
     env_id = check_env_id(args.env)
-    env = _make_env(env_id, parse_env_kwargs(args.env_kwarg, env_id))
+    env = _make_env(env_id, args.env_kwarg)
     protocol = ev.get_protocol(args.protocol or _default_protocol(env_id))
     if args.model == "oracle":
         model = StateOracle(env=env)
@@ -270,7 +266,7 @@ def _default_protocol(env_id: str) -> str:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """``ccmbrl sweep``: the β sweep, resumable, with its report."""
-    from ccmbrl.sweep import make_config, run_sweep
+    from ccmbrl.sweep import make_config
 
     env_id = check_env_id(args.env)
     betas = _betas(args.betas)
@@ -291,20 +287,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.model_kwarg:
         overrides["model_kwargs"] = parse_env_kwargs(args.model_kwarg, env_id)
     cfg = make_config(env_id, quick=args.quick, **overrides)
-    result = run_sweep(
+    return _sweep(
+        args,
         env_id,
         betas,
+        out,
         seeds=args.seeds,
         protocol=args.protocol,
-        out=out,
         backend=args.backend,
-        workers=args.workers,
         config=cfg,
         oracle=not args.no_oracle,
-        progress_bar=not args.quiet,
     )
-    _print_sweep(result, out, args.quiet)
-    return 0
 
 
 def cmd_compare(args: argparse.Namespace) -> int:

@@ -36,15 +36,6 @@ SMALL_PLANNERS = {
 }
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """Tiny models run faster on one thread, and much faster when the 2 cores are shared."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _env(env_id: str = PENDULUM, **kwargs) -> gym.Env:
     return gym.make(env_id, max_episode_steps=EPISODE, **kwargs)
 

@@ -6,16 +6,10 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 
 from ccmbrl import cli
 
 SUBCOMMANDS = ["demo", "collect", "train", "evaluate", "sweep", "compare"]
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    torch.set_num_threads(1)
 
 
 def run(capsys, *argv):

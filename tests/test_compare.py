@@ -7,7 +7,6 @@ import os
 
 import numpy as np
 import pytest
-import torch
 
 from ccmbrl.compare import ALGOS, ComparisonResult, compare, default_algos, plot_runs
 
@@ -18,15 +17,6 @@ TINY_MPC = dict(
     n_epochs=1,
     batch_size=16,
 )
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """Tiny models run faster on one thread, and much faster when the 2 cores are shared."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def test_compare_pendulum_tiny(tmp_path) -> None:

@@ -22,7 +22,7 @@ API = ROOT / "docs" / "api.md"
 MODULES = [
     "ccmbrl.envs", "ccmbrl.data", "ccmbrl.models", "ccmbrl.control", "ccmbrl.losses",
     "ccmbrl.training", "ccmbrl.planning", "ccmbrl.agents", "ccmbrl.compare",
-    "ccmbrl.evaluation", "ccmbrl.sweep", "ccmbrl.cli",
+    "ccmbrl.evaluation", "ccmbrl.report", "ccmbrl.sweep", "ccmbrl.cli",
 ]  # fmt: skip
 
 

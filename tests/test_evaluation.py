@@ -20,11 +20,6 @@ PROTOCOL_FOR = {
 }
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    torch.set_num_threads(1)
-
-
 @pytest.fixture(scope="module")
 def pendulum():
     env = gym.make("ccmbrl/PixelPendulum-v1", dt=0.1)

@@ -10,15 +10,6 @@ from ccmbrl.models.base import WorldModel, to_model_action
 from ccmbrl.oracle import StateOracle
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Planning is many tiny ops: on a shared 2-core box intra-op threads only contend."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def test_reexported_from_planning():
     assert ccmbrl.planning.StateOracle is StateOracle
     assert issubclass(StateOracle, WorldModel)

@@ -34,15 +34,6 @@ def small(name, **kw):
     return make_planner(name, **{**SMALL[name], **kw})
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Planning is many tiny ops: on a shared 2-core box intra-op threads only contend."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 class LinearModel(WorldModel):
     """z' = A z + B a: a tiny exact model for control tests."""
 

@@ -5,7 +5,6 @@ import json
 import math
 
 import pytest
-import torch
 
 from ccmbrl import sweep
 from ccmbrl.sweep import make_config, mean_ci, parse_betas, run_sweep, summarize
@@ -21,11 +20,6 @@ def tiny_config(**kw):
     )  # fmt: skip
     base.update(kw)
     return make_config(ENV, **base)
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")

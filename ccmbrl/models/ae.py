@@ -6,15 +6,20 @@ from collections.abc import Mapping
 from typing import Any
 
 import torch
-from torch import nn
 
-from ccmbrl.models.base import WorldModel, register_model
-from ccmbrl.models.e2c import PRESETS, bernoulli_nll
-from ccmbrl.models.nets import ConvDecoder, ConvEncoder, resolve_architecture
+from ccmbrl.models.base import register_model
+from ccmbrl.models.e2c import PRESETS
+from ccmbrl.models.nets import (
+    ConvDecoder,
+    ConvEncoder,
+    ConvWorldModel,
+    resolve_architecture,
+    transition_mlp,
+)
 
 
 @register_model
-class AE(WorldModel):
+class AE(ConvWorldModel):
     """Deterministic autoencoder with ``z' = z + g([z, a])`` (g an MLP), no explicit A/B heads.
 
     It relies on :class:`WorldModel`'s default autograd :meth:`linearize`. Loss: Bernoulli
@@ -58,16 +63,7 @@ class AE(WorldModel):
         n, m = self.latent_dim, self.action_dim
         self.encoder = ConvEncoder(self.obs_shape, n, arch)
         self.decoder = ConvDecoder(self.encoder, self.obs_shape, n, arch)
-        self.trans = nn.Sequential(
-            nn.Linear(n + m, self.hidden),
-            nn.ELU(),
-            nn.Linear(self.hidden, self.hidden),
-            nn.ELU(),
-            nn.Linear(self.hidden, n),
-        )
-        with torch.no_grad():  # start near the identity map
-            self.trans[-1].weight.mul_(0.1)
-            self.trans[-1].bias.zero_()
+        self.trans = transition_mlp(n + m, self.hidden, n)  # starts near the identity map
 
     def encode(self, obs: torch.Tensor) -> torch.distributions.Normal:
         """A Normal centred on the deterministic code with a fixed tiny scale.
@@ -75,24 +71,11 @@ class AE(WorldModel):
         :param obs: ``(..., F, H, W)`` uint8 or float in [0, 1]
         :return: Normal with batch shape ``(..., n)``
         """
-        x = self.preprocess(obs)
-        z = self.encoder(x.reshape(-1, *self.obs_shape)).reshape(*x.shape[:-3], self.latent_dim)
+        out, lead = self._encoder_out(obs)
+        z = out.reshape(*lead, self.latent_dim)
         return torch.distributions.Normal(
             z, torch.full_like(z, self.encoder_std), validate_args=False
         )
-
-    def decode_logits(self, z: torch.Tensor) -> torch.Tensor:
-        """Pixel logits ``(..., F, H, W)`` for latents ``(..., n)``."""
-        out = self.decoder(z.reshape(-1, self.latent_dim))
-        return out.reshape(*z.shape[:-1], *self.obs_shape)
-
-    def decode(self, z: torch.Tensor) -> torch.Tensor:
-        """Pixel probabilities in [0, 1] for latents ``(..., n)``.
-
-        :param z: latents
-        :return: ``(..., F, H, W)``
-        """
-        return torch.sigmoid(self.decode_logits(z))
 
     def transition(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Residual step ``z + g([z, a])``.
@@ -112,27 +95,14 @@ class AE(WorldModel):
         :return: ``(loss, info)`` with ``train/recon_bce``, ``train/pred_bce``,
             ``train/latent_mse``, ``train/latent_l2``, ``train/model_loss`` and ``_z``
         """
-        x = self.preprocess(batch["obs"])
-        x_next = self.preprocess(batch["next_obs"])
-        a = torch.as_tensor(batch["action"], dtype=x.dtype, device=x.device)
-        b = x.shape[0]
-        z, z_next = self.encode(torch.cat([x, x_next])).loc.split(b)
+        x, x_next, a = self._loss_inputs(batch)
+        z, z_next = self.encode(torch.cat([x, x_next])).loc.split(x.shape[0])
         z_pred = self.transition(z, a)
-        logits = self.decode_logits(torch.cat([z, z_pred]))
-        recon = bernoulli_nll(logits[:b], x)
-        pred = bernoulli_nll(logits[b:], x_next)
+        recon, pred = self._pixel_nll(z, z_pred, x, x_next)
         latent_mse = (z_pred - z_next).square().sum(-1).mean()
         l2 = z.square().sum(-1).mean()
         total = recon + pred + self.latent_weight * latent_mse + self.latent_l2 * l2
-        info: dict[str, Any] = {
-            "train/recon_bce": recon.item(),
-            "train/pred_bce": pred.item(),
-            "train/latent_mse": latent_mse.item(),
-            "train/latent_l2": l2.item(),
-            "train/model_loss": total.item(),
-            "_z": z,
-        }
-        return total, info
+        return total, self._loss_info(total, recon, pred, z, latent_mse=latent_mse, latent_l2=l2)
 
     def config(self) -> dict[str, Any]:
         """Constructor arguments as JSON-serialisable values."""

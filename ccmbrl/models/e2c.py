@@ -6,11 +6,16 @@ from collections.abc import Mapping
 from typing import Any
 
 import torch
-import torch.nn.functional as F
-from torch import nn
 
-from ccmbrl.models.base import WorldModel, register_model
-from ccmbrl.models.nets import ConvDecoder, ConvEncoder, resolve_architecture
+from ccmbrl.models.base import register_model
+from ccmbrl.models.nets import (
+    ConvDecoder,
+    ConvEncoder,
+    ConvWorldModel,
+    bernoulli_nll,  # noqa: F401  (defined here before; kept importable from this module)
+    resolve_architecture,
+    transition_mlp,
+)
 
 TRANSITION_FORMS = ("full", "rank1")
 JACOBIANS = ("model", "autograd")
@@ -24,18 +29,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def bernoulli_nll(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Bernoulli cross-entropy summed over pixels, averaged over the batch.
-
-    :param logits: decoder logits ``(B, F, H, W)``
-    :param target: pixel intensities in [0, 1], same shape
-    :return: scalar
-    """
-    return F.binary_cross_entropy_with_logits(logits, target, reduction="sum") / logits.shape[0]
-
-
 @register_model
-class E2C(WorldModel):
+class E2C(ConvWorldModel):
     """Embed to Control: a VAE with locally linear latent dynamics ``z' = A(z)z + B(z)a + o(z)``.
 
     Loss (per batch mean): Bernoulli cross-entropy of ``o_t`` and of the predicted ``o_{t+1}``,
@@ -88,18 +83,8 @@ class E2C(WorldModel):
         self.decoder = ConvDecoder(self.encoder, self.obs_shape, n, arch)
         a_size = n * n if transition_form == "full" else 2 * n
         self.heads_sizes = (a_size, n * m, n)
-        # ELU keeps A(z), B(z) and the autograd Jacobians smooth in z (planners linearise them)
-        self.trans = nn.Sequential(
-            nn.Linear(n, self.hidden),
-            nn.ELU(),
-            nn.Linear(self.hidden, self.hidden),
-            nn.ELU(),
-            nn.Linear(self.hidden, sum(self.heads_sizes)),
-        )
-        # start near z' = z: A = I + small, B and o small
-        with torch.no_grad():
-            self.trans[-1].weight.mul_(0.1)
-            self.trans[-1].bias.zero_()
+        # starts near z' = z: A = I + small, B and o small
+        self.trans = transition_mlp(n, self.hidden, sum(self.heads_sizes))
 
     # -- building blocks -----------------------------------------------------------------------
     def dynamics(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -124,26 +109,12 @@ class E2C(WorldModel):
         :param obs: ``(..., F, H, W)`` uint8 or float in [0, 1]
         :return: Normal with batch shape ``(..., n)``
         """
-        x = self.preprocess(obs)
-        lead = x.shape[:-3]
-        mean, log_var = self.encoder(x.reshape(-1, *self.obs_shape)).chunk(2, dim=-1)
+        out, lead = self._encoder_out(obs)
+        mean, log_var = out.chunk(2, dim=-1)
         std = torch.exp(0.5 * log_var.clamp(-20.0, 10.0))
         return torch.distributions.Normal(
             mean.reshape(*lead, -1), std.reshape(*lead, -1), validate_args=False
         )
-
-    def decode_logits(self, z: torch.Tensor) -> torch.Tensor:
-        """Pixel logits ``(..., F, H, W)`` for latents ``(..., n)``."""
-        out = self.decoder(z.reshape(-1, self.latent_dim))
-        return out.reshape(*z.shape[:-1], *self.obs_shape)
-
-    def decode(self, z: torch.Tensor) -> torch.Tensor:
-        """Pixel probabilities in [0, 1] for latents ``(..., n)``.
-
-        :param z: latents
-        :return: ``(..., F, H, W)``
-        """
-        return torch.sigmoid(self.decode_logits(z))
 
     def transition(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Next-latent mean ``A(z) z + B(z) a + o(z)``.
@@ -176,9 +147,7 @@ class E2C(WorldModel):
         :return: ``(loss, info)`` with ``train/recon_bce``, ``train/pred_bce``, ``train/kl``,
             ``train/kl_transition``, ``train/model_loss`` and the encoder mean in ``_z``
         """
-        x = self.preprocess(batch["obs"])
-        x_next = self.preprocess(batch["next_obs"])
-        a = torch.as_tensor(batch["action"], dtype=x.dtype, device=x.device)
+        x, x_next, a = self._loss_inputs(batch)
         b = x.shape[0]
         # one encoder pass over o_t and o_{t+1} together (fewer, larger kernels)
         q = self.encode(torch.cat([x, x_next]))
@@ -191,21 +160,11 @@ class E2C(WorldModel):
         z_pred = (A @ z.unsqueeze(-1)).squeeze(-1) + Bu_o
         m_pred = (A @ mu.unsqueeze(-1)).squeeze(-1) + Bu_o
 
-        logits = self.decode_logits(torch.cat([z, z_pred]))
-        recon = bernoulli_nll(logits[:b], x)
-        pred = bernoulli_nll(logits[b:], x_next)
+        recon, pred = self._pixel_nll(z, z_pred, x, x_next)
         kl = (0.5 * (mu.square() + std.square() - 1.0) - torch.log(std)).sum(-1).mean()
         kl_trans = _kl_pushforward(m_pred, A, std, mu_next, std_next).mean()
         total = recon + pred + kl + self.lam * kl_trans
-        info: dict[str, Any] = {
-            "train/recon_bce": recon.item(),
-            "train/pred_bce": pred.item(),
-            "train/kl": kl.item(),
-            "train/kl_transition": kl_trans.item(),
-            "train/model_loss": total.item(),
-            "_z": mu,
-        }
-        return total, info
+        return total, self._loss_info(total, recon, pred, mu, kl=kl, kl_transition=kl_trans)
 
     def config(self) -> dict[str, Any]:
         """Constructor arguments as JSON-serialisable values."""

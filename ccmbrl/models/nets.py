@@ -1,11 +1,20 @@
-"""Convolutional encoders and decoders shared by the world models (the paper's appendix presets)."""
+"""Convolutional encoders and decoders shared by the world models (the paper's appendix presets).
+
+Also the plumbing E2C and AE share: :class:`ConvWorldModel` (decoding, the batch inputs of a loss,
+its two pixel cross-entropy terms), :func:`transition_mlp` and :func:`bernoulli_nll`.
+"""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
+from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import nn
+
+from ccmbrl.models.base import WorldModel
 
 #: Use channels_last memory format in the conv stacks: oneDNN's faster kernels on CPU (measured in
 #: benchmarks/bench_training.py, which also times the contiguous format by switching this off).
@@ -144,3 +153,101 @@ class ConvDecoder(nn.Module):
         """:param z: ``(B, n)``; :return: logits ``(B, F, H, W)``"""
         x = self.fc(z).reshape(z.shape[0], *self.feature_shape)
         return self.net(x.contiguous(memory_format=_FORMAT())).contiguous()
+
+
+def bernoulli_nll(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Bernoulli cross-entropy summed over pixels, averaged over the batch.
+
+    :param logits: decoder logits ``(B, F, H, W)``
+    :param target: pixel intensities in [0, 1], same shape
+    :return: scalar
+    """
+    return F.binary_cross_entropy_with_logits(logits, target, reduction="sum") / logits.shape[0]
+
+
+def transition_mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
+    """Two ELU hidden layers, the last layer scaled down so the model starts near ``z' = z``.
+
+    ELU keeps the transition and its Jacobians smooth in ``z`` (planners linearise them).
+
+    :param in_dim: input size
+    :param hidden: width of both hidden layers
+    :param out_dim: output size
+    :return: the MLP
+    """
+    mlp = nn.Sequential(
+        nn.Linear(in_dim, hidden),
+        nn.ELU(),
+        nn.Linear(hidden, hidden),
+        nn.ELU(),
+        nn.Linear(hidden, out_dim),
+    )
+    with torch.no_grad():
+        mlp[-1].weight.mul_(0.1)
+        mlp[-1].bias.zero_()
+    return mlp
+
+
+class ConvWorldModel(WorldModel):
+    """A :class:`~ccmbrl.models.WorldModel` with a :class:`ConvEncoder` ``encoder`` and a
+    :class:`ConvDecoder` ``decoder``: the decoding and loss plumbing E2C and AE share.
+
+    Subclasses build ``self.encoder`` and ``self.decoder`` and implement :meth:`encode`,
+    :meth:`transition` and :meth:`loss` (with the helpers below).
+    """
+
+    def _encoder_out(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Size]:
+        """Encoder output ``(B, out_dim)`` for observations ``(..., F, H, W)``, and the ``...``."""
+        x = self.preprocess(obs)
+        return self.encoder(x.reshape(-1, *self.obs_shape)), x.shape[:-3]
+
+    def decode_logits(self, z: torch.Tensor) -> torch.Tensor:
+        """Pixel logits ``(..., F, H, W)`` for latents ``(..., n)``."""
+        out = self.decoder(z.reshape(-1, self.latent_dim))
+        return out.reshape(*z.shape[:-1], *self.obs_shape)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """Pixel probabilities in [0, 1] for latents ``(..., n)``.
+
+        :param z: latents
+        :return: ``(..., F, H, W)``
+        """
+        return torch.sigmoid(self.decode_logits(z))
+
+    def _loss_inputs(
+        self, batch: Mapping[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``obs`` and ``next_obs`` as floats in [0, 1], ``action`` as a tensor like them."""
+        x = self.preprocess(batch["obs"])
+        x_next = self.preprocess(batch["next_obs"])
+        a = torch.as_tensor(batch["action"], dtype=x.dtype, device=x.device)
+        return x, x_next, a
+
+    def _pixel_nll(
+        self, z: torch.Tensor, z_pred: torch.Tensor, x: torch.Tensor, x_next: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Cross-entropies of ``x`` decoded from ``z`` and of ``x_next`` from ``z_pred``.
+
+        One decoder pass over both (fewer, larger kernels).
+        """
+        b = z.shape[0]
+        logits = self.decode_logits(torch.cat([z, z_pred]))
+        return bernoulli_nll(logits[:b], x), bernoulli_nll(logits[b:], x_next)
+
+    @staticmethod
+    def _loss_info(
+        total: torch.Tensor,
+        recon: torch.Tensor,
+        pred: torch.Tensor,
+        z: torch.Tensor,
+        **terms: torch.Tensor,
+    ) -> dict[str, Any]:
+        """``loss``'s info: ``train/recon_bce``, ``train/pred_bce``, ``train/<term>``…,
+        ``train/model_loss`` as floats, and the latents ``z`` (in the graph) as ``_z``."""
+        return {
+            "train/recon_bce": recon.item(),
+            "train/pred_bce": pred.item(),
+            **{f"train/{name}": value.item() for name, value in terms.items()},
+            "train/model_loss": total.item(),
+            "_z": z,
+        }
