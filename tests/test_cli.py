@@ -97,3 +97,29 @@ def test_collect_train_evaluate_chain(capsys, tmp_path):
     assert code == 0
     report = json.loads(out)
     assert {"mpc_cost", "return", "time_in_goal", "log_det_W", "log_min_eig_W"} <= set(report)
+
+
+def test_sweep_budget_flags_reach_the_config(capsys, tmp_path, monkeypatch):
+    import ccmbrl.sweep as sweep
+
+    seen = {}
+
+    def fake_run_sweep(env_id, betas, **kwargs):
+        seen.update(kwargs, env_id=env_id, betas=betas)
+        return {"summary": [], "paths": {}}
+
+    monkeypatch.setattr(sweep, "run_sweep", fake_run_sweep)
+    code, _, err = run(
+        capsys, "sweep", "--env", "ccmbrl/PixelPendulum-v1", "--betas", "0,0.5", "--out",
+        str(tmp_path / "s"), "--batch-size", "16", "--lr", "0.005", "--n-train", "123", "-q",
+    )  # fmt: skip
+    assert code == 0, err
+    cfg = seen["config"]
+    assert (cfg.batch_size, cfg.lr, cfg.n_train) == (16, 0.005, 123)
+    assert seen["betas"] == [0.0, 0.5]
+    # without the flags, the preset's values stand (pendulum: batch 32, lr 2e-3)
+    code, _, err = run(
+        capsys, "sweep", "--env", "ccmbrl/PixelPendulum-v1", "--out", str(tmp_path / "t"), "-q"
+    )
+    assert code == 0, err
+    assert (seen["config"].batch_size, seen["config"].lr) == (32, 2e-3)
