@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
+
+from ccmbrl._atomic import atomic_open
 
 #: Where every benchmark writes its JSON figures (git-ignored).
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -20,15 +20,7 @@ def write_result(topic: str, data: Any, indent: int = 1) -> Path:
     :param indent: JSON indentation
     :return: the path written
     """
-    RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / f"{topic}.json"
-    fd, tmp = tempfile.mkstemp(dir=RESULTS, prefix=f".{topic}.json.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=indent)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path) as f:
+        json.dump(data, f, indent=indent)
     return path

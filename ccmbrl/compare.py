@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -26,6 +25,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.preprocessing import is_image_space
 
 import ccmbrl  # noqa: F401  (registers the ccmbrl/ env ids)
+from ccmbrl._atomic import atomic_open, atomic_path
 from ccmbrl.agents import MPCAgent
 from ccmbrl.envs import base_env_id
 
@@ -99,10 +99,8 @@ class ComparisonResult:
             "tensorboard_log": self.tensorboard_log,
             "rows": self.rows,
         }
-        fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
+        with atomic_open(path) as f:
             json.dump(payload, f, indent=2)
-        os.replace(tmp, path)
 
 
 def _largest_divisor(n: int, at_most: int) -> int:
@@ -365,11 +363,9 @@ def plot_runs(
     ax.legend()
     fig.tight_layout()
     out = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(out))
-    os.makedirs(folder, exist_ok=True)
-    stem, ext = os.path.splitext(out)
-    tmp = f"{stem}.tmp{os.getpid()}{ext}"
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, out)
+    try:
+        with atomic_path(out, suffix=os.path.splitext(out)[1]) as tmp:
+            fig.savefig(tmp, dpi=120)
+    finally:
+        plt.close(fig)
     return drawn

@@ -12,12 +12,13 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from ccmbrl._atomic import atomic_write_text
 
 if TYPE_CHECKING:  # annotations only: no import of the sweep at run time
     from ccmbrl.sweep import SweepConfig
@@ -48,19 +49,7 @@ def write_json(path: Path, obj: Any) -> Path:
     return _atomic_write(path, json.dumps(obj, indent=1, allow_nan=True))
 
 
-def _atomic_write(path: Path, text: str) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; results are meant to be shared
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return path
+_atomic_write = atomic_write_text
 
 
 # ---------------------------------------------------------------------------------------------

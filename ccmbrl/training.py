@@ -15,6 +15,7 @@ from stable_baselines3.common.logger import Image, Logger
 from stable_baselines3.common.utils import configure_logger
 from tqdm.auto import tqdm
 
+from ccmbrl._atomic import atomic_open
 from ccmbrl.models.base import WorldModel, space_action_dim, to_model_action
 
 #: Formats that cannot show images (SB3 raises on them otherwise).
@@ -317,12 +318,8 @@ def save_history(history: list[dict[str, float]], path: str | os.PathLike) -> Pa
     :return: the path written
     """
     import json
-    import tempfile
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
+    with atomic_open(path) as f:
         json.dump(history, f, indent=1)
-    os.replace(tmp, path)
     return path

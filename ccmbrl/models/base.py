@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
@@ -13,6 +12,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
+
+from ccmbrl._atomic import atomic_open
 
 #: Registered world-model classes by name (``"E2C"``, ``"AE"``, …), used by :meth:`WorldModel.load`
 #: and by anything that builds a model from a name (the agent, the CLI, the sweep).
@@ -316,15 +317,8 @@ class WorldModel(nn.Module):
             "config": json.dumps(self.config()),
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
         }
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                torch.save(payload, f)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with atomic_open(path, "wb") as f:
+            torch.save(payload, f)
         return path
 
     @classmethod
