@@ -25,7 +25,7 @@ if TYPE_CHECKING:  # annotations only: no import of the sweep at run time
 
 
 # ---------------------------------------------------------------------------------------------
-# Helpers the sweep uses too: cell names, the env of a config, atomic files
+# Helpers the sweep uses too: cell names, the env of a config
 # ---------------------------------------------------------------------------------------------
 def _tag(beta: float) -> str:
     return f"beta{beta:g}"
@@ -46,10 +46,7 @@ def write_json(path: Path, obj: Any) -> Path:
     :param obj: JSON-serialisable object
     :return: the path
     """
-    return _atomic_write(path, json.dumps(obj, indent=1, allow_nan=True))
-
-
-_atomic_write = atomic_write_text
+    return atomic_write_text(path, json.dumps(obj, indent=1, allow_nan=True))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -152,7 +149,7 @@ def write_csv(rows: Sequence[dict], path: str | os.PathLike) -> Path:
     writer = csv.DictWriter(buf, fieldnames=first + rest, extrasaction="ignore")
     writer.writeheader()
     writer.writerows(rows)
-    return _atomic_write(Path(path), buf.getvalue())
+    return atomic_write_text(Path(path), buf.getvalue())
 
 
 def plot_beta_sweep(summary: Sequence[dict], path: str | os.PathLike, title: str = "") -> Path:
@@ -255,5 +252,5 @@ def write_report(
     lines += ["Budget and settings: `" + json.dumps(budget) + "`", ""]
     if wall_s is not None:
         lines += [f"Wall time of this run: {wall_s:.0f} s.", ""]
-    paths["summary"] = _atomic_write(out / "summary.md", "\n".join(lines))
+    paths["summary"] = atomic_write_text(out / "summary.md", "\n".join(lines))
     return paths
