@@ -30,6 +30,7 @@ nav:
       - The MPC agent: agent.md
       - Comparison with SB3: comparison.md
       - Custom envs and models: custom-envs.md
+      - Reliability and security: reliability.md
   - Results: results.md
   - API reference: api.md
   - Contributing:

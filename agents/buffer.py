@@ -6,7 +6,10 @@ so the buffer's content is handed to ``ccmbrl.training.fit`` as a dataset of mem
 
 from __future__ import annotations
 
+import logging
+import os
 import tempfile
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -15,19 +18,57 @@ from gymnasium import spaces
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
+from ccmbrl._atomic import remove_stale_leftovers
 from ccmbrl.data import TransitionDataset
 
 __all__ = ["add_dataset", "as_dataset", "make_replay_buffer", "transitions"]
 
 
-def make_replay_buffer(buffer_size: int, batch_size: int) -> tuple[TensorDictReplayBuffer, str]:
-    """A replay buffer memory-mapped in a new temporary folder (the caller removes the folder).
+class _QuietStorageInit(logging.Filter):
+    """Drops torchrl's ``Initialized LazyMemmapStorage ...`` INFO record.
+
+    torchrl logs it (to stdout, with raw ANSI colour codes) on every buffer's first write, so
+    every ``MPCAgent`` printed it even at ``verbose=0``. Only that record is dropped; torchrl's
+    other messages, and this one when the user sets ``RL_LOGGING_LEVEL``, still show.
+    """
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Initialized LazyMemmapStorage")
+
+
+def _quiet_torchrl_storage_log() -> None:
+    if "RL_LOGGING_LEVEL" in os.environ:  # the user asked for torchrl's logs
+        return
+    log = logging.getLogger("torchrl")
+    if not any(isinstance(f, _QuietStorageInit) for f in log.filters):
+        log.addFilter(_QuietStorageInit())
+
+
+_quiet_torchrl_storage_log()
+
+
+#: Name prefix of the replay buffers' memmap folders (the owner's process id follows).
+BUFFER_PREFIX = "ccmbrl_mpc_buffer_"
+
+
+def make_replay_buffer(
+    buffer_size: int, batch_size: int, root: str | os.PathLike | None = None
+) -> tuple[TensorDictReplayBuffer, str]:
+    """A replay buffer memory-mapped in a new folder (the caller removes the folder).
+
+    The folder is ``<root>/ccmbrl_mpc_buffer_pid<pid>_<random>``. A killed agent cannot remove
+    its folder, so the folders of processes that no longer run (and, for names without a process
+    id, ones untouched for an hour) are removed here first.
 
     :param buffer_size: capacity in transitions (the files are allocated on the first write)
     :param batch_size: the buffer's default sample size
+    :param root: parent folder (default: the system's temporary folder)
     :return: ``(buffer, folder)``
     """
-    folder = tempfile.mkdtemp(prefix="ccmbrl_mpc_buffer_")
+    root = Path(tempfile.gettempdir() if root is None else root)
+    root.mkdir(parents=True, exist_ok=True)
+    remove_stale_leftovers(root, [f"{BUFFER_PREFIX}*"])
+    folder = tempfile.mkdtemp(prefix=f"{BUFFER_PREFIX}pid{os.getpid()}_", dir=root)
     storage = LazyMemmapStorage(int(buffer_size), scratch_dir=folder)
     return TensorDictReplayBuffer(storage=storage, batch_size=int(batch_size)), folder
 
@@ -59,9 +100,11 @@ def transitions(
         action = action.reshape(-1, *action_space.shape)
     n, shape = action.shape[0], observation_space.shape
     return TensorDict(
-        obs=torch.as_tensor(np.asarray(obs), dtype=torch.uint8).reshape(n, *shape),
+        obs=torch.as_tensor(np.asarray(obs, dtype=observation_space.dtype)).reshape(n, *shape),
         action=action,
-        next_obs=torch.as_tensor(np.asarray(next_obs), dtype=torch.uint8).reshape(n, *shape),
+        next_obs=torch.as_tensor(np.asarray(next_obs, dtype=observation_space.dtype)).reshape(
+            n, *shape
+        ),
         reward=torch.as_tensor(np.asarray(reward), dtype=torch.float32).reshape(n),
         terminated=torch.as_tensor(np.asarray(terminated), dtype=torch.bool).reshape(n),
         batch_size=[n],

@@ -6,6 +6,7 @@ import dataclasses
 import shutil
 import sys
 import time
+import warnings
 import weakref
 from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
@@ -18,20 +19,29 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 from torchrl.data import TensorDictReplayBuffer
 
+from ccmbrl.agents._io import (
+    check_agent_zip,
+    check_env_id,
+    load_agent_safely,
+    save_agent,
+)
 from ccmbrl.agents.buffer import add_dataset, as_dataset, make_replay_buffer, transitions
 from ccmbrl.agents.policy import MPCPolicy
 from ccmbrl.data import TransitionDataset
 from ccmbrl.envs import base_env_id, reset_to_state
 from ccmbrl.losses import ControllabilityLoss
 from ccmbrl.models import MODELS
-from ccmbrl.models.base import WorldModel, space_action_dim
-from ccmbrl.planning import default_horizon, goal_state_for
-from ccmbrl.training import fit
+from ccmbrl.models.base import WorldModel
+from ccmbrl.recipes import recipe, train_model
+from ccmbrl.tasks import TASKS
 
 SelfMPCAgent = TypeVar("SelfMPCAgent", bound="MPCAgent")
+
+#: The pixel world model ``MPCAgent(policy="auto")`` builds for image observations.
+DEFAULT_PIXEL_MODEL = "E2C"
 
 
 def _resolve_policy(policy: Any) -> tuple[type[BasePolicy], type[WorldModel] | None, Any]:
@@ -43,8 +53,8 @@ def _resolve_policy(policy: Any) -> tuple[type[BasePolicy], type[WorldModel] | N
     if isinstance(policy, type) and issubclass(policy, MPCPolicy):
         return policy, None, None  # SB3's load() path: the world model comes from the saved data
     if isinstance(policy, str):
-        if policy == "MPCPolicy":
-            return MPCPolicy, None, None
+        if policy in ("MPCPolicy", "auto"):
+            return MPCPolicy, None, None  # "auto": chosen from the observation space at setup
         by_lower = {name.lower(): cls for name, cls in MODELS.items()}
         if policy.lower() in by_lower:
             return MPCPolicy, by_lower[policy.lower()], None
@@ -74,19 +84,40 @@ def _probe_env(env: VecEnv) -> tuple[gym.Env, bool]:
             if copy.observation_space == env.observation_space:
                 return copy, True
             copy.close()
-    if isinstance(env, DummyVecEnv):
-        return env.envs[0], False
+    # VecEnv wrappers that change the observations (VecFrameStack, VecTransposeImage, ...): the
+    # goal image is rendered by the pixel env itself, so the agent must see its observations
+    inner, changed = env, []
+    while isinstance(inner, VecEnvWrapper):
+        if inner.observation_space != inner.venv.observation_space:
+            changed.append(type(inner).__name__)
+        inner = inner.venv
+    if changed:
+        own, seen = inner.observation_space, env.observation_space
+        frames = f"frames={seen.shape[0]}" if len(getattr(seen, "shape", ())) == 3 else "frames=N"
+        raise ValueError(
+            f"{' and '.join(changed)} changes the pixel env's observations from "
+            f"{getattr(own, 'shape', own)} to {getattr(seen, 'shape', seen)}; MPCAgent plans on "
+            "the pixel env's own observations (its goal image is rendered by that env): drop "
+            f"{changed[0]} and stack frames in the pixel env instead, e.g. "
+            f"gym.make(env_id, {frames}) or register_pixel_env(..., {frames})"
+        )
+    if isinstance(inner, DummyVecEnv):
+        return inner.envs[0], False
     raise ValueError(
-        f"cannot copy an env of {env!r} (no re-makeable spec): pass a DummyVecEnv or an env id"
+        f"cannot build a copy of the envs of {type(inner).__name__}: they have no re-makeable "
+        "spec and live in other processes; register the env with gymnasium.register and pass "
+        "its id, or wrap it in a DummyVecEnv"
     )
 
 
-def _env_dt(env: gym.Env) -> float | None:
-    base = env.unwrapped
-    for name in ("dt", "tau"):
-        if isinstance(getattr(base, name, None), (int, float)):
-            return float(getattr(base, name))
-    return None
+def default_model_name(observation_space: spaces.Space) -> str:
+    """The world model ``MPCAgent(policy="auto")`` builds for an observation space.
+
+    :param observation_space: the env's observation space
+    :return: ``"MLP"`` for flat state observations ``(d,)``, the default pixel model for images
+    """
+    shape = getattr(observation_space, "shape", None) or ()
+    return "MLP" if len(shape) == 1 else DEFAULT_PIXEL_MODEL
 
 
 class MPCAgent(BaseAlgorithm):
@@ -97,24 +128,31 @@ class MPCAgent(BaseAlgorithm):
     ``learning_starts`` steps, then refits the world model with :func:`ccmbrl.training.fit` on the
     replay buffer every ``train_freq`` steps and acts by planning towards the goal state's latent.
 
-    :param policy: the world model: a name from ``ccmbrl.models.MODELS`` (``"E2C"``, …), a
-        ``WorldModel`` subclass (built with ``for_env(env, **policy_kwargs)``) or an instance
+    :param policy: the world model: ``"auto"`` (:func:`default_model_name`: ``"MLP"`` for state
+        observations, the default pixel model for images), a name from ``ccmbrl.models.MODELS``
+        (``"E2C"``, ``"MLP"``, …), a ``WorldModel`` subclass (built with
+        ``for_spaces(observation_space, action_space, **policy_kwargs)``) or an instance
     :param env: the pixel env (a Gymnasium env, its id, or a VecEnv); ``None`` only for loading
     :param beta: controllability weight: shorthand for ``plugins=[ControllabilityLoss(beta)]``
     :param plugins: loss plugins handed to ``fit`` (``beta > 0`` appends a ControllabilityLoss)
-    :param planner: planner name: ``"random"``, ``"cem"``, ``"mppi"`` or ``"ilqr"``
-    :param horizon: planning horizon in steps; ``None``: ``ccmbrl.planning.default_horizon`` for
-        the env's base id and time step (long enough to swing the pendulum up)
+    :param planner: planner name: ``"icem"`` (default), ``"mppi"``, ``"cem"``, ``"random"`` or
+        ``"ilqr"`` (see ``ccmbrl.planning.PLANNERS`` and docs/planners.md for the measurements)
+    :param horizon: planning horizon in steps; ``None``: the task's default for the env's time
+        step (:meth:`ccmbrl.tasks.Task.default_horizon`: 2 s ahead for the pendulum)
     :param planner_kwargs: extra planner arguments (e.g. ``dict(num_samples=500, iterations=5)``)
+    :param objective: ``"auto"`` (``"return"`` when the world model has a reward head, else
+        ``"quadratic"``), ``"return"`` (plan on the predicted env return) or ``"quadratic"``
+        (the paper's latent cost ``|z − z_g|²`` around the goal observation's latent)
     :param cost_Q: latent state weight of the quadratic cost (scalar or matrix)
     :param cost_R: action weight of the quadratic cost (scalar or matrix)
-    :param goal_state: true state to steer to; ``None``: ``ccmbrl.planning.goal_state_for`` the
-        base env (pendulum upright at rest, cart-pole centred upright)
-    :param learning_rate: world-model learning rate (a float or a schedule of progress remaining)
+    :param goal_state: true state to steer to (quadratic objective only); ``None``: the task's
+        ``goal_state`` (pendulum upright at rest, cart-pole centred upright)
+    :param learning_rate: world-model learning rate (a float or a schedule of progress
+        remaining); ``None``: the model's recipe (:func:`ccmbrl.recipes.recipe`)
     :param learning_starts: random-action steps before the first fit and MPC
     :param train_freq: env steps between refits of the world model
-    :param n_epochs: epochs over the replay buffer per refit
-    :param batch_size: minibatch size of ``fit``
+    :param n_epochs: epochs over the replay buffer per refit; ``None``: the model's recipe
+    :param batch_size: minibatch size of ``fit``; ``None``: the model's recipe
     :param buffer_size: replay buffer capacity in transitions (memory-mapped on disk)
     :param dataset: a ``TransitionDataset`` of offline data that seeds the replay buffer
     :param policy_kwargs: keyword arguments of the world model's constructor (e.g. ``latent_dim``)
@@ -131,22 +169,23 @@ class MPCAgent(BaseAlgorithm):
 
     def __init__(
         self,
-        policy: str | type[WorldModel] | WorldModel = "E2C",
+        policy: str | type[WorldModel] | WorldModel = "auto",
         env: GymEnv | str | None = None,
         *,
         beta: float = 0.0,
         plugins: Sequence[Any] | None = None,
-        planner: str = "cem",
+        planner: str = "icem",
         horizon: int | None = None,
         planner_kwargs: dict[str, Any] | None = None,
+        objective: str = "auto",
         cost_Q: float | np.ndarray = 1.0,
         cost_R: float | np.ndarray = 0.01,
         goal_state: np.ndarray | None = None,
-        learning_rate: float | Schedule = 3e-4,
-        learning_starts: int = 1000,
-        train_freq: int = 1000,
-        n_epochs: int = 10,
-        batch_size: int = 128,
+        learning_rate: float | Schedule | None = None,
+        learning_starts: int = 400,
+        train_freq: int = 200,
+        n_epochs: int | None = None,
+        batch_size: int | None = None,
         buffer_size: int = 100_000,
         dataset: TransitionDataset | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -175,15 +214,30 @@ class MPCAgent(BaseAlgorithm):
         for name, value, low in (
             ("learning_starts", learning_starts, 0),
             ("train_freq", train_freq, 1),
-            ("n_epochs", n_epochs, 1),
-            ("batch_size", batch_size, 1),
+            ("n_epochs", 1 if n_epochs is None else n_epochs, 1),
+            ("batch_size", 1 if batch_size is None else batch_size, 1),
             ("buffer_size", buffer_size, 1),
         ):
-            if not isinstance(value, (int, np.integer)) or value < low:
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
                 raise ValueError(f"{name}={value!r} must be an integer >= {low}")
-        if horizon is not None and (not isinstance(horizon, (int, np.integer)) or horizon < 1):
-            raise ValueError(f"horizon={horizon!r} must be a positive integer or None (default)")
-        self.world_model_class = model_class or MODELS["E2C"]
+        if horizon is not None and (
+            isinstance(horizon, (bool, np.bool_))
+            or not isinstance(horizon, (int, np.integer))
+            or horizon < 1
+        ):
+            raise ValueError(
+                f"horizon={horizon!r} must be a positive whole number of steps (e.g. horizon=10) "
+                "or None (the env's default)"
+            )
+        if goal_state is not None:
+            goal = np.asarray(goal_state)
+            if goal.dtype.kind not in "biuf" or goal.ndim != 1 or not np.isfinite(goal).all():
+                raise ValueError(
+                    f"goal_state={goal_state!r} must be a 1-D array of finite numbers shaped like "
+                    "info['state'] (e.g. [0.0, 0.0] for the pendulum upright at rest)"
+                )
+        self.world_model_class = model_class
+        self.objective = objective
         self._world_model_init = model_instance
         self.world_model_config: dict[str, Any] | None = None
         self.beta = float(beta)
@@ -207,8 +261,8 @@ class MPCAgent(BaseAlgorithm):
         self.base_env_id: str | None = None
         self.learning_starts = int(learning_starts)
         self.train_freq = int(train_freq)
-        self.n_epochs = int(n_epochs)
-        self.batch_size = int(batch_size)
+        self.n_epochs = None if n_epochs is None else int(n_epochs)
+        self.batch_size = None if batch_size is None else int(batch_size)
         self.buffer_size = int(buffer_size)
         self._seed_dataset = dataset
         self._last_fit_timestep: int | None = None
@@ -229,23 +283,21 @@ class MPCAgent(BaseAlgorithm):
         if not isinstance(self.observation_space, spaces.Box):
             raise TypeError(
                 f"observation space {self.observation_space!r} is not supported: MPCAgent needs "
-                "the Box image observations of a pixel env (e.g. 'ccmbrl/PixelPendulum-v1')"
+                "Box observations (images of a pixel env, or a flat state vector)"
             )
 
-    def _env_facts(self) -> None:
-        """Base id, default horizon and the goal observation, read from a copy of the env."""
+    def _env_facts(self, need_goal: bool) -> None:
+        """Base id, default horizon and (for the quadratic objective) the goal observation, read
+        from a copy of the env."""
         probe, is_copy = _probe_env(self.env)
         try:
             self.base_env_id = base_env_id(probe)
-            try:
-                default_goal = goal_state_for(self.base_env_id)
-            except ValueError:
-                default_goal = None  # planning knows the pendulum and the cart-pole only
-            if self.horizon is None:
-                known = default_goal is not None
-                self.horizon = (
-                    int(default_horizon(self.base_env_id, _env_dt(probe))) if known else 10
-                )
+            task = TASKS.get(self.base_env_id)
+            default_goal = None if task is None else task.goal()
+            if self.horizon is None:  # envs without a registered task: 10 steps
+                self.horizon = 10 if task is None else task.default_horizon(task.env_dt(probe))
+            if not need_goal:
+                return
             if self.goal_state is None:
                 if default_goal is None:
                     raise ValueError(
@@ -253,7 +305,14 @@ class MPCAgent(BaseAlgorithm):
                         "true state to steer to> (shaped like info['state'])"
                     )
                 self.goal_state = np.asarray(default_goal, dtype=np.float64)
-            obs, _ = reset_to_state(probe, self.goal_state, seed=self.seed)
+            try:
+                obs, _ = reset_to_state(probe, self.goal_state, seed=self.seed)
+            except TypeError as err:
+                raise ValueError(
+                    f"objective='quadratic' needs a goal observation, which only a pixel env can "
+                    f"render ({err}): use objective='return' with a reward-head model (e.g. "
+                    "'MLP') on a state env"
+                ) from err
             self.goal_obs = np.asarray(obs, dtype=self.observation_space.dtype).copy()
         finally:
             if is_copy:
@@ -262,35 +321,43 @@ class MPCAgent(BaseAlgorithm):
                 self._last_obs = None  # the training env itself was moved: reset before learning
 
     def _build_world_model(self) -> WorldModel:
+        if self.world_model_class is None:
+            self.world_model_class = MODELS[default_model_name(self.observation_space)]
         if self._world_model_init is not None:
             model = self._world_model_init
             self._world_model_init = None
         elif self.world_model_config is not None:
             model = self.world_model_class(**self.world_model_config)
-        elif hasattr(self.world_model_class, "for_spaces"):
-            model = self.world_model_class.for_spaces(
-                self.observation_space, self.action_space, **self.policy_kwargs
-            )
         else:
-            model = self.world_model_class(
-                obs_shape=self.observation_space.shape,
-                action_dim=space_action_dim(self.action_space),
-                **self.policy_kwargs,
+            task = TASKS.get(self.base_env_id) if self.base_env_id is not None else None
+            # the task's facts (termination, latent topology), then the user's arguments
+            kwargs = {**self.world_model_class.task_defaults(task), **self.policy_kwargs}
+            model = self.world_model_class.for_spaces(
+                self.observation_space, self.action_space, **kwargs
             )
         self.world_model_config = model.config()
         return model
 
     def _setup_model(self) -> None:
         """Build the world model, the policy (planner + cost) and the replay buffer."""
-        self._setup_lr_schedule()
         self.set_random_seed(self.seed)
-        if self.goal_obs is None:
-            if self.env is None:
-                raise ValueError(
-                    "MPCAgent needs an env to build its goal observation: pass env=..."
-                )
-            self._env_facts()
+        if self.base_env_id is None and self.env is not None:
+            self._env_facts(need_goal=False)
         model = self._build_world_model()
+        # unset training arguments follow the model's recipe (ccmbrl.recipes)
+        defaults = recipe(model)
+        if self.learning_rate is None:
+            self.learning_rate = defaults["lr"]
+        self.n_epochs = defaults["epochs"] if self.n_epochs is None else self.n_epochs
+        self.batch_size = defaults["batch_size"] if self.batch_size is None else self.batch_size
+        self._setup_lr_schedule()
+        need_goal = self.objective == "quadratic" or (
+            self.objective == "auto" and not model.has_reward
+        )
+        if self.base_env_id is None or (need_goal and self.goal_obs is None):
+            if self.env is None:
+                raise ValueError("MPCAgent needs an env to read its task facts: pass env=...")
+            self._env_facts(need_goal)
         self.policy = self.policy_class(
             self.observation_space,
             self.action_space,
@@ -303,6 +370,7 @@ class MPCAgent(BaseAlgorithm):
             cost_R=self.cost_R,
             goal_obs=self.goal_obs,
             seed=self.seed,
+            objective=self.objective,
         )
         self.policy = self.policy.to(self.device)
         self._check_planner()
@@ -358,11 +426,13 @@ class MPCAgent(BaseAlgorithm):
 
     # -- training ------------------------------------------------------------------------------
     def train(self) -> None:
-        """Refit the world model on the whole replay buffer with ``fit`` (``n_epochs`` epochs)."""
+        """Refit the world model on the whole replay buffer with its recipe
+        (:func:`ccmbrl.recipes.train_model`: ``fit`` for ``n_epochs`` epochs, then a decoupled
+        model's dynamics refit)."""
         dataset = self.buffer_dataset()
         lr = float(self.lr_schedule(self._current_progress_remaining))
         self.policy.set_training_mode(True)
-        fit(
+        train_model(
             self.policy.world_model,
             dataset,
             plugins=self.plugins,
@@ -425,6 +495,16 @@ class MPCAgent(BaseAlgorithm):
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
+        if total_timesteps <= self.learning_starts:
+            # the loop fits only once num_timesteps >= learning_starts, and stops at the total
+            warnings.warn(
+                f"learn() stops at {total_timesteps} steps, before learning_starts="
+                f"{self.learning_starts}: the world model is never trained in this call (random "
+                "actions only, no train/* logs); pass total_timesteps > learning_starts, or a "
+                "smaller learning_starts",
+                UserWarning,
+                stacklevel=2,
+            )
         callback.on_training_start(locals(), globals())
         env = self.env
         assert env is not None and self._last_obs is not None
@@ -513,11 +593,14 @@ class MPCAgent(BaseAlgorithm):
 
     # -- env handling --------------------------------------------------------------------------
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
-        """Set a new env with the same spaces (SB3's ``set_env``, with an explanatory error).
+        """Set a new env with the same spaces and base env (SB3's ``set_env``, clearer errors).
 
-        :param env: the new env
+        :param env: the new env; its base env (e.g. ``Pendulum-v1``) must be the agent's
         :param force_reset: reset it before the next ``learn``
         """
+        spaces_of = (getattr(env, "observation_space", None), getattr(env, "action_space", None))
+        if spaces_of == (self.observation_space, self.action_space):  # else SB3's message below
+            check_env_id(self.base_env_id, env, "set_env to")
         try:
             super().set_env(env, force_reset=force_reset)
         except (ValueError, AssertionError) as err:
@@ -525,6 +608,24 @@ class MPCAgent(BaseAlgorithm):
                 f"{err}. This MPCAgent was built for observation space {self.observation_space} "
                 f"and action space {self.action_space}: pass an env with exactly these spaces"
             ) from err
+
+    def save(
+        self,
+        path: Any,
+        exclude: Any = None,
+        include: Any = None,
+    ) -> None:
+        """Save the agent to SB3's zip, atomically (a temporary file renamed into place).
+
+        A crash mid-save leaves the previous file intact. Besides SB3's members the zip holds
+        ``ccmbrl_agent.json``: a JSON form of every attribute SB3 pickles, so
+        ``load(path, safe=True)`` needs no unpickling. The replay buffer is not saved.
+
+        :param path: destination (``.zip`` added when there is no suffix) or a file object
+        :param exclude: attribute names to leave out, in addition to the default ones
+        :param include: attribute names to save even though they are excluded by default
+        """
+        save_agent(self, super().save, path, exclude, include)
 
     @classmethod
     def load(  # type: ignore[override]
@@ -535,29 +636,47 @@ class MPCAgent(BaseAlgorithm):
         custom_objects: dict[str, Any] | None = None,
         print_system_info: bool = False,
         force_reset: bool = True,
+        safe: bool = False,
         **kwargs: Any,
     ) -> SelfMPCAgent:
         """Load an agent saved with :meth:`save` (SB3's zip); the replay buffer is not saved.
 
+        .. warning:: With ``safe=False`` (SB3's own ``load``) the zip's ``data`` member is
+           unpickled (cloudpickle), so a crafted file can run code: load only files you trust.
+           ``safe=True`` never unpickles — it rebuilds the agent from the zip's JSON entries and
+           ``policy.pth`` read with ``torch.load(weights_only=True)`` — and works for agents
+           saved by this :meth:`save` with built-in plugins and a constant learning rate
+           (``custom_objects`` and ``print_system_info`` are not used then).
+
+        The zip is checked first (CRC of every member, the members an agent needs), and an env
+        of another base env than the agent's is refused, even with identical spaces.
+
         :param path: path (or file-like) of the zip
-        :param env: env to run on; must have the saved observation and action spaces
+        :param env: env to run on; must have the saved observation and action spaces and base env
         :param device: torch device
         :param custom_objects: objects replacing saved ones (SB3's semantics)
         :param print_system_info: print the saving and current system info
         :param force_reset: reset the env before the next ``learn``
+        :param safe: never unpickle (for files from an untrusted source)
         :param kwargs: attributes to override after loading
         :return: the loaded agent
         """
+        check_agent_zip(path)
         try:
-            return super().load(
-                path,
-                env=env,
-                device=device,
-                custom_objects=custom_objects,
-                print_system_info=print_system_info,
-                force_reset=force_reset,
-                **kwargs,
-            )
+            if safe:
+                agent = load_agent_safely(
+                    cls, path, env=env, device=device, force_reset=force_reset, **kwargs
+                )
+            else:
+                agent = super().load(
+                    path,
+                    env=env,
+                    device=device,
+                    custom_objects=custom_objects,
+                    print_system_info=print_system_info,
+                    force_reset=force_reset,
+                    **kwargs,
+                )
         except ValueError as err:
             if "spaces do not match" not in str(err):
                 raise
@@ -565,3 +684,6 @@ class MPCAgent(BaseAlgorithm):
                 f"cannot load {path!r} onto this env: {err}. Pass an env with the spaces the agent "
                 "was trained on (same pixel env id, size and frames), or env=None to predict only"
             ) from err
+        if env is not None:
+            check_env_id(agent.base_env_id, env, f"load {str(path)!r} onto")
+        return agent

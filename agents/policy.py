@@ -11,7 +11,10 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 
 from ccmbrl.models.base import WorldModel, space_action_dim
-from ccmbrl.planning import QuadraticCost, make_planner
+from ccmbrl.planning import QuadraticCost, RewardObjective, make_planner
+
+#: Planning objectives by name (``"auto"``: ``"return"`` for models with a reward head).
+OBJECTIVES = ("auto", "return", "quadratic")
 
 
 class MPCPolicy(BasePolicy):
@@ -21,6 +24,14 @@ class MPCPolicy(BasePolicy):
     weights in ``policy.pth``; the goal observation is the buffer ``goal_obs`` and is saved with
     them. :meth:`_predict` encodes the (uint8, channel-first, not rescaled) observation to the
     encoder mean, plans a sequence of actions against :attr:`cost` and returns the first action.
+
+    ``deterministic`` (of ``predict``, ``evaluate_policy``, ``EvalCallback``): MPC has no action
+    distribution to sample from, so it changes nothing; every call returns the first action of the
+    plan the planner settles on. Sampling planners (random shooting, CEM, MPPI) draw candidate
+    sequences from their own generator, seeded by ``seed`` and reseeded whenever every env starts
+    an episode (``episode_start`` all ``True``), so an episode's actions are a function of the
+    weights, the observations and the seed, whatever ``deterministic`` says. Exploration in
+    ``MPCAgent.learn`` comes from its ``learning_starts`` random steps, not from this flag.
 
     :param observation_space: the env's observation space
     :param action_space: the env's action space (Box or Discrete, as the planner allows)
@@ -35,8 +46,12 @@ class MPCPolicy(BasePolicy):
     :param cost_R: action weight of the quadratic cost (scalar or ``(m, m)`` matrix)
     :param goal_obs: observation of the goal state, ``observation_space.shape`` uint8; its encoder
         mean is the goal latent ``z_g``. ``None``: zeros (a placeholder that loading overwrites)
-    :param seed: seed of the planner's random generator; ``predict(..., deterministic=True)`` at an
-        episode start reseeds from it (``None`` reseeds from 0)
+    :param seed: seed of the planner's random generator; ``predict`` reseeds from it when every
+        env starts an episode (``None`` reseeds from 0)
+    :param objective: ``"return"``: minus the return predicted by the model's reward head
+        (:class:`~ccmbrl.planning.RewardObjective`); ``"quadratic"``: the paper's latent
+        ``|z − z_g|²`` cost around the goal observation's latent; ``"auto"``: ``"return"`` when
+        the model has a reward head, else ``"quadratic"``
     """
 
     def __init__(
@@ -53,6 +68,7 @@ class MPCPolicy(BasePolicy):
         cost_R: float | np.ndarray = 0.01,
         goal_obs: np.ndarray | None = None,
         seed: int | None = None,
+        objective: str = "auto",
     ) -> None:
         super().__init__(observation_space, action_space, normalize_images=False)
         if not isinstance(world_model, WorldModel):
@@ -79,7 +95,15 @@ class MPCPolicy(BasePolicy):
             )
         if not isinstance(horizon, (int, np.integer)) or int(horizon) < 1:
             raise ValueError(f"horizon={horizon!r} must be a positive integer number of steps")
+        if objective not in OBJECTIVES:
+            raise ValueError(f"objective={objective!r} is unknown: use one of {OBJECTIVES}")
+        if objective == "return" and not world_model.has_reward:
+            raise ValueError(
+                f"objective='return' needs a reward head, which {type(world_model).__name__} "
+                "does not have: use objective='quadratic' or a model with a reward head"
+            )
         self.world_model = world_model
+        self.objective = objective
         self.planner_name = str(planner)
         self.horizon = int(horizon)
         self.planner_kwargs = dict(planner_kwargs or {})
@@ -127,8 +151,18 @@ class MPCPolicy(BasePolicy):
             return self.world_model.encode(self.goal_obs.unsqueeze(0)).mean[0].detach()
 
     @property
-    def cost(self) -> QuadraticCost:
-        """The latent quadratic cost around the goal latent, rebuilt whenever the weights change."""
+    def objective_name(self) -> str:
+        """The objective in use: ``"return"`` or ``"quadratic"`` (``"auto"`` resolved)."""
+        if self.objective == "auto":
+            return "return" if self.world_model.has_reward else "quadratic"
+        return self.objective
+
+    @property
+    def cost(self) -> QuadraticCost | RewardObjective:
+        """What the planner minimises: the predicted return's negative, or the latent quadratic
+        cost around the goal latent (rebuilt whenever the weights change)."""
+        if self.objective_name == "return":
+            return RewardObjective(self.world_model)
         key = self._params_key()
         if self._cost is None or key != self._cost_key:
             self._cost = QuadraticCost(self._goal_latent(), Q=self.cost_Q, R=self.cost_R)
@@ -209,7 +243,7 @@ class MPCPolicy(BasePolicy):
         :param observation: one observation or a VecEnv batch
         :param state: unused (no recurrent state), returned as is
         :param episode_start: bool per env: ``True`` resets that env's warm start
-        :param deterministic: with ``episode_start`` all ``True``, reseed the planner first
+        :param deterministic: accepted for SB3's API; no effect (see the class docstring)
         :return: ``(actions, state)``
         """
         self.check_observation(observation)
@@ -248,6 +282,7 @@ class MPCPolicy(BasePolicy):
             cost_Q=self.cost_Q,
             cost_R=self.cost_R,
             seed=self.seed,
+            objective=self.objective,
             world_model=self.world_model,
         )
         return data

@@ -2,16 +2,18 @@
 
 A dataset holds triples ``(obs, action, next_obs)`` of stacked frames plus the true ``state`` /
 ``next_state``, ``reward`` and ``terminated``. It is backed by a :class:`tensordict.TensorDict`;
-``save`` writes tensordict's memory-mapped format plus a JSON header, and ``load`` maps it back
-without reading it into RAM.
+``save`` writes one raw memory-mappable file per array plus a JSON header with their checksums,
+and ``load`` maps them back without reading them into RAM (and without unpickling anything).
 """
 
 from __future__ import annotations
 
+import glob
+import hashlib
 import json
 import math
 import os
-import shutil
+import re
 import uuid
 from collections.abc import Callable
 from pathlib import Path
@@ -20,19 +22,39 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from tensordict import TensorDict
+from tensordict import MemoryMappedTensor, TensorDict
 from tqdm.auto import tqdm
 
 import ccmbrl
+from ccmbrl._atomic import (
+    DIGEST,
+    STALE_AFTER_S,
+    atomic_write_text,
+    fsync_path,
+    remove_path,
+    remove_stale_leftovers,
+    temp_name,
+)
 from ccmbrl.envs import PixelObservation, find_pixel_wrapper, get_state_sampler
 from ccmbrl.envs.dynamics import step_states
 
 HEADER_NAME = "ccmbrl_dataset.json"
 FORMAT = "ccmbrl.TransitionDataset"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: arrays in a version folder, checksums; version 1 (flat) still loads
 _FIELDS = ("obs", "action", "next_obs", "state", "next_state", "reward", "terminated")
 _REQUIRED = ("obs", "action", "next_obs")
 _CHUNK = 2048  # transitions per collection chunk (progress-bar granularity)
+_WRITE_BYTES = 1 << 24  # bytes per write (and hash update) when saving
+_LOAD_RETRIES = 5  # header re-reads when a concurrent save removes the version just read
+_TD_META = "meta.json"  # tensordict's metadata in version-1 datasets (never read)
+#: dtypes an array may have (a header naming another is refused)
+_DTYPES: dict[str, torch.dtype] = {
+    name: getattr(torch, name)
+    for name in (
+        "uint8", "int8", "int16", "int32", "int64", "bool",
+        "float16", "bfloat16", "float32", "float64",
+    )
+}  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------
@@ -259,101 +281,324 @@ class TransitionDataset:
             },
         }
 
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write the dataset to the directory ``path`` atomically (temp dir, then rename).
+    def _write_arrays(self, folder: Path) -> dict[str, str]:
+        """Write every field as a raw C-order ``<key>.memmap`` file; return their checksums."""
+        folder.mkdir()
+        checksums = {}
+        for key, value in self._td.items():
+            if not isinstance(value, torch.Tensor) or key not in _FIELDS:
+                raise TypeError(
+                    f"field {key!r} ({type(value).__name__}) cannot be saved: a dataset holds "
+                    f"only the tensors {_FIELDS}"
+                )
+            file = folder / f"{key}.memmap"
+            h = hashlib.new(DIGEST)
+            with open(file, "wb") as f:
+                rows = max(1, _WRITE_BYTES // max(1, value[:1].numel() * value.element_size()))
+                for start in range(0, max(len(value), 1), rows):
+                    chunk = value[start : start + rows].detach().cpu().contiguous()
+                    raw = chunk.reshape(-1).view(torch.uint8).numpy()
+                    f.write(memoryview(raw))
+                    h.update(memoryview(raw))
+                f.flush()
+                os.fsync(f.fileno())
+            os.chmod(file, 0o444)  # written once: loaded mappings are private (copy-on-write)
+            checksums[key] = f"{DIGEST}:{h.hexdigest()}"
+        fsync_path(folder)
+        return checksums
 
-        An existing dataset directory at ``path`` is replaced; anything else there is refused.
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the dataset to the directory ``path``; a reader never sees it missing or half-done.
+
+        The arrays go to a new version folder ``path/v-<pid>-<random>/`` (one raw
+        ``<key>.memmap`` file each, flushed to disk), then the JSON header
+        ``path/ccmbrl_dataset.json`` — which names that folder and holds a BLAKE2b checksum of
+        every array — is replaced atomically, and only then is the previous version removed. So
+        a concurrent :meth:`load` gets the old or the new dataset, and a killed ``save`` leaves
+        the previous one intact; leftovers of killed writers are removed by the next ``save``.
+        A new ``path`` is built under a temporary name and renamed into place. An existing
+        dataset at ``path`` is replaced; anything else there is refused.
 
         :param path: target directory
         :return: the directory written
         """
         path = Path(path)
-        header = json.dumps(self._header(), indent=1)  # fails early on non-JSON meta
+        header = self._header()
+        json.dumps(header)  # fails early on non-JSON meta
         if path.exists() and not (path / HEADER_NAME).is_file():
             raise ValueError(f"{str(path)!r} exists and is not a ccmbrl dataset: choose a new path")
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
+        name = glob.escape(path.name)
+        remove_stale_leftovers(path.parent, [f".{name}.tmp-*", f".{name}.old-*"])
+        version = f"v-{os.getpid()}-{uuid.uuid4().hex[:12]}"
+        if not path.exists():
+            tmp = path.parent / temp_name(path.name)
+            try:
+                tmp.mkdir()
+                header["data_dir"], header["checksums"] = version, self._write_arrays(tmp / version)
+                with open(tmp / HEADER_NAME, "w", encoding="utf-8") as f:
+                    f.write(json.dumps(header, indent=1))
+                    f.flush()
+                    os.fsync(f.fileno())
+                fsync_path(tmp)
+                try:
+                    os.rename(tmp, path)  # fails if another writer created path meanwhile
+                    fsync_path(path.parent)
+                    return path
+                except OSError:
+                    if not (path / HEADER_NAME).is_file():
+                        raise
+                    os.rename(tmp / version, path / version)  # replace theirs, as below
+            finally:
+                if tmp.exists():
+                    remove_path(tmp)
+        else:
+            current = _current_data_dir(path)
+            # unreferenced versions: of killed writers, or orphaned by one killed mid-switch
+            remove_stale_leftovers(
+                path,
+                ["v-*", ".old-*", f".{HEADER_NAME}.tmp-*"],
+                keep=[current] if current else [],
+                max_age=STALE_AFTER_S,
+            )
+            try:
+                header["data_dir"] = version
+                header["checksums"] = self._write_arrays(path / version)
+            except BaseException:
+                remove_path(path / version)
+                raise
+        # the switch: one atomic rename of the header
+        old_header = _read_json(path / HEADER_NAME)
         try:
-            self._td.memmap(prefix=tmp, copy_existing=True)
-            (tmp / HEADER_NAME).write_text(header)
-            if path.exists():
-                old = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
-                os.replace(path, old)
-                os.replace(tmp, path)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                shutil.rmtree(tmp, ignore_errors=True)
+            atomic_write_text(path / HEADER_NAME, json.dumps(header, indent=1))
+        except BaseException:
+            remove_path(path / version)
+            raise
+        _remove_version(path, old_header, keep=version)
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> TransitionDataset:
+    def load(cls, path: str | os.PathLike, *, verify: bool = True) -> TransitionDataset:
         """Map a saved dataset back from disk (it stays memory-mapped, not read into RAM).
 
+        Nothing is unpickled: only the arrays the JSON header names are mapped, as raw bytes of
+        the header's dtype and shape; any other entry in the folder (a pickle, an extra file) is
+        refused, as is a dtype, shape or name the header may not give. With ``verify`` every
+        array's BLAKE2b checksum is compared to the header's (a flipped byte is caught).
+
         :param path: a directory written by :meth:`save`
+        :param verify: check the arrays' checksums (reads each file once: about 0.2 s per 100 MB
+            on 2 cores)
         :return: the dataset
         """
         path = Path(path)
-        header_file = path / HEADER_NAME
-        if not header_file.is_file():
-            raise ValueError(
-                f"{str(path)!r} is not a ccmbrl dataset (no {HEADER_NAME}): pass a directory "
-                "written by TransitionDataset.save"
-            )
+        for attempt in range(_LOAD_RETRIES):
+            header = _load_header(path)
+            try:
+                td = _map_arrays(path, header, verify=verify)
+            except FileNotFoundError:
+                # a concurrent save switched the header and removed the version we read it for
+                if attempt == _LOAD_RETRIES - 1 or _read_json(path / HEADER_NAME) == header:
+                    raise ValueError(
+                        f"{str(path)!r} lacks arrays its header names: the dataset is damaged, "
+                        "save it again"
+                    ) from None
+                continue
+            break
         try:
-            header = json.loads(header_file.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise ValueError(
-                f"{str(header_file)!r} is corrupt ({e}): save the dataset again"
-            ) from None
-        if not isinstance(header, dict) or header.get("format") != FORMAT:
-            raise ValueError(f"{str(header_file)!r} is not a {FORMAT} header: wrong file")
-        if header.get("format_version") != FORMAT_VERSION:
-            raise ValueError(
-                f"{str(path)!r} has format_version={header.get('format_version')!r}; this ccmbrl "
-                f"reads version {FORMAT_VERSION}: re-collect or convert the dataset"
-            )
-        n, arrays = header.get("n"), header.get("arrays", {})
-        if not isinstance(n, int) or any(k not in arrays for k in _REQUIRED):
-            raise ValueError(f"{str(header_file)!r} lacks n or the obs/action/next_obs arrays")
-        for key, spec in arrays.items():
-            if key not in _FIELDS or not spec.get("shape") or spec["shape"][0] != n:
-                raise ValueError(f"{str(header_file)!r}: array {key!r} {spec!r} does not fit n={n}")
-            expected = (
-                math.prod(spec["shape"])
-                * torch.empty((), dtype=getattr(torch, spec["dtype"])).element_size()
-            )
-            file = path / f"{key}.memmap"
-            size = file.stat().st_size if file.is_file() else None
-            if size != expected:
-                raise ValueError(
-                    f"{str(file)!r} holds {size} bytes, expected {expected} for shape "
-                    f"{spec['shape']} {spec['dtype']}: the dataset is truncated or damaged, "
-                    "save it again"
-                )
-        try:
-            td = TensorDict.load_memmap(path)
-        except Exception as e:  # tensordict's own metadata is damaged
-            raise ValueError(
-                f"cannot map {str(path)!r} ({e}): the dataset is damaged, save it again"
-            ) from None
-        for key, spec in arrays.items():
-            got = td.get(key, None)
-            if (
-                got is None
-                or list(got.shape) != spec["shape"]
-                or str(got.dtype) != f"torch.{spec['dtype']}"
-            ):
-                raise ValueError(f"{str(path)!r}: array {key!r} does not match its header {spec!r}")
+            observation_space = space_from_json(header["observation_space"])
+            action_space = space_from_json(header["action_space"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise _fail(path / HEADER_NAME, f"has a damaged space ({e!r}): save it again") from None
+        env_id, meta = header.get("env_id"), header.get("meta") or {}
+        if not (env_id is None or isinstance(env_id, str)) or not isinstance(meta, dict):
+            raise _fail(path / HEADER_NAME, "has a damaged env_id or meta: save it again")
         return cls(
             td,
-            observation_space=space_from_json(header["observation_space"]),
-            action_space=space_from_json(header["action_space"]),
-            env_id=header.get("env_id"),
-            meta=header.get("meta") or {},
+            observation_space=observation_space,
+            action_space=action_space,
+            env_id=env_id,
+            meta=meta,
         )
+
+
+# --------------------------------------------------------------------------------------------
+# Persistence helpers (no pickling anywhere)
+# --------------------------------------------------------------------------------------------
+_VERSION_RE = re.compile(r"v-\d+-[0-9a-f]+")
+
+
+def _read_json(file: Path) -> Any:
+    try:
+        return json.loads(file.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def _current_data_dir(path: Path) -> str | None:
+    header = _read_json(path / HEADER_NAME)
+    data_dir = header.get("data_dir") if isinstance(header, dict) else None
+    return data_dir if isinstance(data_dir, str) and _VERSION_RE.fullmatch(data_dir) else None
+
+
+def _remove_version(path: Path, old_header: Any, keep: str) -> None:
+    """Remove the arrays a replaced header named (a version folder, or version 1's flat files)."""
+    if not isinstance(old_header, dict):
+        return
+    data_dir = old_header.get("data_dir")
+    if isinstance(data_dir, str) and _VERSION_RE.fullmatch(data_dir) and data_dir != keep:
+        # renamed first, so a removal cut short leaves a leftover named after this process
+        doomed = path / f".old-{os.getpid()}-{uuid.uuid4().hex[:12]}"
+        try:
+            os.rename(path / data_dir, doomed)
+        except OSError:
+            return  # already gone (a concurrent save removed it)
+        remove_path(doomed)
+    elif old_header.get("format_version") == 1:
+        names = [f"{k}.memmap" for k in old_header.get("arrays", {}) if k in _FIELDS]
+        for name in [*names, _TD_META]:
+            remove_path(path / name)
+
+
+def _fail(path: Path, problem: str) -> ValueError:
+    return ValueError(f"{str(path)!r} {problem}")
+
+
+def _load_header(path: Path) -> dict[str, Any]:
+    header_file = path / HEADER_NAME
+    if not header_file.is_file():
+        raise ValueError(
+            f"{str(path)!r} is not a ccmbrl dataset (no {HEADER_NAME}): pass a directory "
+            "written by TransitionDataset.save"
+        )
+    try:
+        header = json.loads(header_file.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{str(header_file)!r} is corrupt ({e}): save the dataset again") from None
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        raise ValueError(f"{str(header_file)!r} is not a {FORMAT} header: wrong file")
+    version = header.get("format_version")
+    if version not in (1, FORMAT_VERSION):
+        raise ValueError(
+            f"{str(path)!r} has format_version={version!r}; this ccmbrl reads versions 1 and "
+            f"{FORMAT_VERSION}: re-collect or convert the dataset"
+        )
+    n, arrays = header.get("n"), header.get("arrays")
+    if (
+        isinstance(n, bool)
+        or not isinstance(n, int)
+        or n < 0
+        or not isinstance(arrays, dict)
+        or any(k not in arrays for k in _REQUIRED)
+    ):
+        raise _fail(
+            header_file, "lacks n or the obs/action/next_obs arrays: save the dataset again"
+        )
+    for key, spec in arrays.items():
+        if key not in _FIELDS:
+            raise _fail(
+                header_file,
+                f"names an array {key!r}; a dataset holds only {_FIELDS}: wrong or tampered file",
+            )
+        shape = spec.get("shape") if isinstance(spec, dict) else None
+        if (
+            not isinstance(shape, list)
+            or not shape
+            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)
+            or shape[0] != n
+        ):
+            raise _fail(header_file, f"array {key!r} {spec!r} does not fit n={n}")
+        if spec.get("dtype") not in _DTYPES:
+            raise _fail(
+                header_file,
+                f"gives array {key!r} dtype={spec.get('dtype')!r}, not one of {sorted(_DTYPES)}: "
+                "the header is damaged, save the dataset again",
+            )
+    if version == FORMAT_VERSION:
+        data_dir, checksums = header.get("data_dir"), header.get("checksums")
+        if not isinstance(data_dir, str) or not _VERSION_RE.fullmatch(data_dir):
+            raise _fail(header_file, f"names data_dir={data_dir!r}, not a version folder")
+        if not isinstance(checksums, dict) or set(checksums) != set(arrays):
+            raise _fail(header_file, "lacks a checksum for every array: save the dataset again")
+    return header
+
+
+def _check_entries(path: Path, header: dict[str, Any]) -> Path:
+    """The folder holding the arrays; refuse any entry there the header does not account for."""
+    arrays = {f"{k}.memmap" for k in header["arrays"]}
+    if header["format_version"] == 1:
+        folder, allowed = path, arrays | {HEADER_NAME, _TD_META}
+    else:
+        folder, allowed = path / header["data_dir"], arrays
+        for entry in path.iterdir():  # other versions and temporaries: concurrent or killed saves
+            name = entry.name
+            if name == HEADER_NAME or name.startswith((f".{HEADER_NAME}.tmp-", ".old-")):
+                continue  # the header, or a save's work in progress
+            if _VERSION_RE.fullmatch(name):  # never read unless the header names it
+                continue
+            raise _fail(
+                path,
+                f"holds an unexpected entry {name!r}: a ccmbrl dataset holds only its header and "
+                "version folders, and loading never runs other files; remove it",
+            )
+    if not folder.is_dir():
+        raise FileNotFoundError(folder)
+    for entry in folder.iterdir():
+        is_file = entry.is_file()
+        if entry.name in allowed and not is_file and not entry.exists():
+            raise FileNotFoundError(entry)  # removed by a concurrent save: the caller retries
+        if entry.name not in allowed or not is_file:
+            raise _fail(
+                folder,
+                f"holds an entry {entry.name!r} its header does not name: a dataset holds only "
+                "the arrays of its header (loading never unpickles); remove it or save again",
+            )
+    return folder
+
+
+def _map_file(file: Path, dtype: torch.dtype, shape: list[int]) -> MemoryMappedTensor:
+    """A private (copy-on-write) read-only-file mapping: writes to the tensor never reach the
+    file, and a file removed meanwhile raises ``FileNotFoundError`` (never re-creates it, as a
+    read-write mapping would)."""
+    raw = np.memmap(file, dtype=np.uint8, mode="c")
+    tensor = MemoryMappedTensor(torch.from_numpy(raw).view(dtype).reshape(shape))
+    tensor.filename, tensor._handler, tensor.index = str(file), None, None
+    tensor.parent_shape = torch.Size(shape)
+    return tensor
+
+
+def _map_arrays(path: Path, header: dict[str, Any], verify: bool) -> TensorDict:
+    folder = _check_entries(path, header)
+    n, tensors = header["n"], {}
+    for key, spec in header["arrays"].items():
+        dtype = _DTYPES[spec["dtype"]]
+        shape = spec["shape"]
+        expected = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
+        file = folder / f"{key}.memmap"
+        size = file.stat().st_size  # FileNotFoundError: the caller retries (concurrent save)
+        if size != expected:
+            raise ValueError(
+                f"{str(file)!r} holds {size} bytes, expected {expected} for shape "
+                f"{shape} {spec['dtype']}: the dataset is truncated or damaged, save it again"
+            )
+        if expected == 0:
+            tensors[key] = torch.empty(shape, dtype=dtype)
+            continue
+        tensor = _map_file(file, dtype, shape)  # FileNotFoundError: the caller retries
+        if verify and header["format_version"] == FORMAT_VERSION:
+            algo, _, want = str(header["checksums"][key]).partition(":")
+            if algo != DIGEST:
+                raise _fail(file, f"has a {algo!r} checksum; this ccmbrl checks {DIGEST!r} ones")
+            raw = tensor.reshape(-1).view(torch.uint8).numpy()
+            got = hashlib.new(DIGEST, memoryview(raw)).hexdigest()
+            if got != want:
+                raise ValueError(
+                    f"{str(file)!r} fails its checksum ({DIGEST} {got[:16]}… != header's "
+                    f"{want[:16]}…): the array was modified or damaged on disk; save or copy the "
+                    "dataset again"
+                )
+        tensors[key] = tensor
+    return TensorDict(tensors, batch_size=[n])
 
 
 # --------------------------------------------------------------------------------------------

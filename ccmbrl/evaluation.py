@@ -36,20 +36,23 @@ from ccmbrl._atomic import atomic_path
 from ccmbrl.control import log_det_gramian, log_min_eig_gramian
 from ccmbrl.envs import base_env_id, reset_to_state
 from ccmbrl.models.base import WorldModel, to_model_action
+from ccmbrl.tasks import TASKS
 
 LatentFn = Callable[[np.ndarray, dict], torch.Tensor]
 
-#: State indices that are angles (wrapped to [-π, π) before any cost or goal test), by base env id.
-ANGLE_INDICES: dict[str, tuple[int, ...]] = {"Pendulum-v1": (0,), "CartPole-v1": (2,)}
+#: State indices that are angles (wrapped to [-π, π) before any cost or goal test), by base env id
+#: (derived from :mod:`ccmbrl.tasks`, the one home of these facts).
+ANGLE_INDICES: dict[str, tuple[int, ...]] = {k: t.angle_indices for k, t in TASKS.items()}
 
-#: Index of the angle the goal region is defined on, by base env id.
-GOAL_ANGLE_INDEX: dict[str, int] = {"Pendulum-v1": 0, "CartPole-v1": 2}
+#: Index of the angle the goal region is defined on, by base env id (from :mod:`ccmbrl.tasks`).
+GOAL_ANGLE_INDEX: dict[str, int] = {
+    k: t.goal_angle_index for k, t in TASKS.items() if t.goal_angle_index is not None
+}
 
 #: Start states of the prediction strips (paper figures 3–4), Gymnasium convention (θ = 0 up):
 #: pendulum π/4 from the bottom at rest; cart-pole pole π/10 from the top at rest.
 STRIP_STARTS: dict[str, tuple[float, ...]] = {
-    "Pendulum-v1": (math.pi - math.pi / 4, 0.0),
-    "CartPole-v1": (0.0, 0.0, math.pi / 10, 0.0),
+    k: t.strip_start for k, t in TASKS.items() if t.strip_start is not None
 }
 
 
@@ -182,12 +185,11 @@ def oracle_latent_fn(oracle: Any) -> LatentFn:
     return latent
 
 
-#: Per-dimension latent weights of the StateOracle's cost (its latent is the true state):
-#: velocities weighted 0.1 as in Pendulum-v1's reward. With unit weights the planner, which
-#: looks 1 s ahead, will not pump energy and never swings the pendulum up.
+#: Per-dimension latent weights of the StateOracle's cost (its latent is the true state), by base
+#: env id (from :mod:`ccmbrl.tasks`): velocities weighted 0.1 as in Pendulum-v1's reward. With unit
+#: weights the planner will not pump energy and never swings the pendulum up.
 ORACLE_Q: dict[str, tuple[float, ...]] = {
-    "Pendulum-v1": (1.0, 1.0, 0.1),  # (cos θ, sin θ, θ̇)
-    "CartPole-v1": (0.1, 0.1, 1.0, 0.1),  # (x, ẋ, θ, θ̇)
+    k: t.oracle_weights for k, t in TASKS.items() if t.oracle_weights is not None
 }
 
 

@@ -7,6 +7,8 @@ maps log keys to floats. :class:`ControllabilityLoss` is the first one.
 
 from __future__ import annotations
 
+import math
+import numbers
 from collections.abc import Mapping
 from typing import Protocol
 
@@ -16,6 +18,12 @@ from ccmbrl.control import log_det_gramian, log_min_eig_gramian
 from ccmbrl.models.base import WorldModel
 
 CRITERIA = ("log_det", "log_min_eig")
+
+
+def _real(value: object, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name}={value!r} must be a number")
+    return float(value)
 
 
 class LossPlugin(Protocol):
@@ -67,8 +75,17 @@ class ControllabilityLoss:
             raise ValueError(
                 f"jacobian={jacobian!r} is unknown: pass None (the model's linearize) or 'autograd'"
             )
-        if not float(eps) >= 0.0:
-            raise ValueError(f"eps={eps} must be >= 0 (a small floor such as 1e-6)")
+        if not 0.0 <= _real(eps, "eps") < math.inf:
+            raise ValueError(
+                f"eps={eps!r} must be a finite number >= 0 (a small floor such as 1e-6)"
+            )
+        if target is not None and not math.isfinite(_real(target, "target")):
+            raise ValueError(
+                f"target={target!r} must be a finite level of the criterion, e.g. target=0.0"
+            )
+        for name, value in (("beta_lr", beta_lr), ("beta_init", beta_init), ("beta_max", beta_max)):
+            if not math.isfinite(_real(value, name)):
+                raise ValueError(f"{name}={value!r} must be a finite number")
         self.auto = isinstance(beta, str)
         if self.auto:
             if beta != "auto":
@@ -81,10 +98,13 @@ class ControllabilityLoss:
                     f"beta_max={beta_max}"
                 )
             beta = float(beta_init)
-        elif isinstance(beta, bool) or not isinstance(beta, (int, float)):
+        elif isinstance(beta, bool) or not isinstance(beta, numbers.Real):
             raise TypeError(f"beta={beta!r} must be a float >= 0 or 'auto'")
-        if not float(beta) >= 0.0:
-            raise ValueError(f"beta={beta} must be >= 0: β = 0 is the unconstrained baseline")
+        if not 0.0 <= float(beta) < math.inf:
+            raise ValueError(
+                f"beta={beta!r} must be a finite number >= 0 (β = 0 is the unconstrained "
+                "baseline; the paper's values lie in [0, 5]), or 'auto'"
+            )
         self.beta = float(beta)
         self.criterion, self.jacobian, self.eps = criterion, jacobian, float(eps)
         self.target = None if target is None else float(target)

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from ccmbrl.models.base import WorldModel
+from ccmbrl.tasks import get_task
 
 # Gymnasium's defaults (Pendulum-v1 and CartPole-v1 __init__), used when no env instance is given.
 _PENDULUM = {"dt": 0.05, "g": 10.0, "m": 1.0, "l": 1.0, "max_speed": 8.0, "max_torque": 2.0}
@@ -190,6 +191,40 @@ class StateOracle(WorldModel):
         """
         raise TypeError("StateOracle is exact and has no parameters: there is nothing to fit")
 
+    #: The oracle knows the env's own reward (and termination), so it plans on the true return.
+    has_reward = True
+
+    def reward(self, z: torch.Tensor, a: torch.Tensor, z_next: torch.Tensor) -> torch.Tensor:
+        """Gymnasium's reward of the step (Pendulum: ``−(θ² + 0.1 θ̇² + 0.001 u²)`` of the state
+        before the step; CartPole: 1 per step).
+
+        :param z: latents before the step ``(..., n)``
+        :param a: model-space actions ``(..., m)``
+        :param z_next: latents after the step
+        :return: rewards ``(...)``
+        """
+        if self.family == "Pendulum":
+            th = torch.atan2(z[..., 1], z[..., 0])
+            u = a[..., 0].to(z.dtype) * self.params["max_torque"]
+            return -(th**2 + 0.1 * z[..., 2] ** 2 + 0.001 * u**2)
+        return torch.ones_like(z[..., 0])
+
+    def continuation(
+        self, z: torch.Tensor, a: torch.Tensor, z_next: torch.Tensor
+    ) -> torch.Tensor | None:
+        """CartPole: 1 while the next state is inside Gymnasium's limits (|x| ≤ 2.4, |θ| ≤ 12°),
+        else 0. Pendulum: ``None`` (it never terminates).
+
+        :param z: latents before the step
+        :param a: model-space actions
+        :param z_next: latents after the step
+        :return: continuation flags ``(...)`` or ``None``
+        """
+        if self.family == "Pendulum":
+            return None
+        inside = (z_next[..., 0].abs() <= 2.4) & (z_next[..., 2].abs() <= 12 * math.pi / 180)
+        return inside.to(z_next.dtype)
+
     def transition(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Gymnasium's step in torch on latents ``(..., n)`` and model actions ``(..., m)``.
 
@@ -235,34 +270,27 @@ class StateOracle(WorldModel):
         return {"base_id": self.base_id, "dt": self.dt, "obs_shape": list(self.obs_shape)}
 
 
-# -- task facts: goals and horizons --------------------------------------------------------------
+# -- task facts (kept as functions for the planners' API; the facts live in ccmbrl.tasks) ------
 def goal_state_for(base_id: str) -> np.ndarray:
-    """The regulation goal of a known task as a true state (float64).
+    """The regulation goal of a known task as a true state (float64), from :mod:`ccmbrl.tasks`.
 
     Pendulum ``(θ, θ̇) = (0, 0)``: upright at rest. CartPole ``(x, ẋ, θ, θ̇) = 0``: centred upright.
 
     :param base_id: Gymnasium id of the base env, e.g. ``"Pendulum-v1"``
     :return: the goal state
     """
-    return np.zeros(2 if _family(base_id) == "Pendulum" else 4, dtype=np.float64)
+    return get_task(base_id).goal()
 
 
 def default_horizon(base_id: str, dt: float | None = None) -> int:
-    """A planning horizon that can solve the task: it must look about one second ahead.
+    """A planning horizon that can solve the task (:meth:`ccmbrl.tasks.Task.default_horizon`).
 
-    Pendulum: ``ceil(1.0 / dt)`` steps (20 at Gymnasium's dt = 0.05, 10 at the paper's dt = 0.1),
-    because with perfect dynamics a 0.5 s look-ahead never swings the pendulum up (see
-    docs/planners.md). CartPole: 10 steps (0.2 s at τ = 0.02), enough to balance the pole.
+    Pendulum: ``ceil(2.0 / dt)`` steps (40 at Gymnasium's dt = 0.05, 20 at the paper's dt = 0.1):
+    with the true dynamics a 1 s look-ahead swings up from PCC's starts only 41% of the time
+    against 63% at 2 s (docs/planners.md). CartPole: 10 steps (0.2 s at τ = 0.02).
 
     :param base_id: Gymnasium id of the base env
     :param dt: the env's time step in seconds (default: Gymnasium's)
     :return: horizon in steps
     """
-    family = _family(base_id)
-    if family == "CartPole":
-        return 10
-    if dt is None:
-        dt = 0.05
-    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt={dt!r} must be a positive number of seconds, e.g. 0.05")
-    return max(1, math.ceil(1.0 / dt - 1e-9))
+    return get_task(base_id).default_horizon(dt)

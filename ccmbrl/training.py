@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import math
+import numbers
 import os
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -16,7 +18,13 @@ from stable_baselines3.common.utils import configure_logger
 from tqdm.auto import tqdm
 
 from ccmbrl._atomic import atomic_open
-from ccmbrl.models.base import WorldModel, space_action_dim, to_model_action
+from ccmbrl.models.base import (
+    MODELS,
+    WorldModel,
+    read_checkpoint,
+    space_action_dim,
+    to_model_action,
+)
 
 #: Formats that cannot show images (SB3 raises on them otherwise).
 _NO_IMAGE_FORMATS = ("stdout", "log", "json", "csv")
@@ -73,7 +81,145 @@ def dataset_tensors(model: WorldModel, dataset: Any) -> dict[str, torch.Tensor]:
     action = to_model_action(action_space, torch.as_tensor(_field(dataset, "action")))
     if len(action) != len(obs) or not torch.isfinite(action).all():
         raise ValueError("dataset actions must be finite, one per observation")
-    return {"obs": obs, "next_obs": next_obs, "action": action}
+    out = {"obs": obs, "next_obs": next_obs, "action": action}
+    for name in ("reward", "terminated"):  # for models with reward / termination heads
+        value = getattr(dataset, name, None)
+        if value is not None:
+            out[name] = torch.as_tensor(value).reshape(len(obs))
+    return out
+
+
+def _whole(value: Any, name: str, example: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name}={value!r} must be a whole number >= 1, e.g. {example}")
+    return int(value)
+
+
+def _base_id(env_id: str | None) -> str | None:
+    """The base env under a registered pixel env id (``ccmbrl/PixelPendulum-v1`` → Pendulum)."""
+    if env_id is None:
+        return None
+    import gymnasium as gym
+
+    try:
+        return gym.spec(env_id).kwargs.get("base_env_id") or env_id
+    except gym.error.Error:
+        return env_id
+
+
+def _data_spec(dataset: Any) -> dict[str, Any] | None:
+    """What a model trained on ``dataset`` is for: base env id and action space (JSON)."""
+    from ccmbrl.data import space_to_json
+
+    space = getattr(dataset, "action_space", None)
+    env_id = getattr(dataset, "env_id", None)
+    meta = getattr(dataset, "meta", None) or {}
+    base = meta.get("base_env_id") if isinstance(meta, Mapping) else None
+    base = base or _base_id(env_id)
+    if space is None and base is None:
+        return None
+    try:
+        space_json = None if space is None else space_to_json(space)
+    except TypeError:
+        space_json = None
+    return {"env_id": env_id, "base_env_id": base, "action_space": space_json}
+
+
+def _check_compatible(model: WorldModel, spec: dict[str, Any] | None) -> None:
+    """Refuse data of another env than the data ``model`` was trained on (``model.trained_on``)."""
+    prev = getattr(model, "trained_on", None)
+    if not isinstance(prev, Mapping) or spec is None:
+        return
+    for key, what in (("base_env_id", "env"), ("action_space", "action space")):
+        old, new = prev.get(key), spec.get(key)
+        if old is not None and new is not None and old != new:
+            raise ValueError(
+                f"the model was trained on data of {what} {old!r} but this dataset's {what} is "
+                f"{new!r}: build a model for this env (e.g. E2C.for_env(...)), or set "
+                "model.trained_on = None to fine-tune across envs on purpose"
+            )
+
+
+def _rng_state(gen: torch.Generator, device: torch.device) -> dict[str, Any]:
+    state = {"shuffle": gen.get_state(), "torch": torch.get_rng_state()}
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def _plugin_state(plugin: Any) -> dict[str, Any]:
+    """A plugin's state: its ``state_dict()``, else its plain-valued attributes (e.g. auto-β)."""
+    if callable(getattr(plugin, "state_dict", None)):
+        return {"state_dict": plugin.state_dict()}
+    attrs = getattr(plugin, "__dict__", {})
+    plain = (bool, int, float, str, type(None))
+    return {"attrs": {k: v for k, v in attrs.items() if isinstance(v, plain)}}
+
+
+def _read_resume(resume: str | os.PathLike, model: WorldModel) -> dict[str, Any]:
+    path, payload = read_checkpoint(resume)
+    state = payload.get("training_state")
+    if not isinstance(state, dict):
+        raise ValueError(
+            f"{str(path)!r} holds a model but no training state (it was not written by "
+            "fit(checkpoint=...)): fine-tune from it with init_from= instead of resume="
+        )
+    name = next((k for k, v in MODELS.items() if v is type(model)), None)
+    if payload["class"] != name or json.loads(payload["config"]) != json.loads(
+        json.dumps(model.config())
+    ):
+        raise ValueError(
+            f"{str(path)!r} is a checkpoint of {payload['class']}{payload['config']} but the model "
+            f"is {type(model).__name__}{json.dumps(model.config())}: resume with the same model"
+        )
+    return {"path": path, "state": state, "state_dict": payload["state_dict"]}
+
+
+def _restore(
+    resumed: dict[str, Any],
+    resume: str | os.PathLike,
+    model: WorldModel,
+    optimizer: torch.optim.Optimizer,
+    gen: torch.Generator,
+    plugins: list[Callable],
+    settings: dict[str, Any],
+    device: torch.device,
+) -> tuple[list[dict[str, float]], int, int]:
+    """Put the model, optimiser, RNGs and plugins back as they were after the saved epoch."""
+    state, path = resumed["state"], resumed["path"]
+    try:
+        saved = state["settings"]
+        changed = {k: (saved.get(k), v) for k, v in settings.items() if saved.get(k) != v}
+        if changed:
+            diff = ", ".join(f"{k}: saved {a!r}, now {b!r}" for k, (a, b) in changed.items())
+            raise ValueError(
+                f"cannot resume from {str(path)!r} with other settings ({diff}): resume with the "
+                "interrupted run's dataset and settings (or start afresh with init_from=)"
+            )
+        model.load_state_dict(resumed["state_dict"])
+        model.to(device)
+        optimizer.load_state_dict(state["optimizer"])
+        gen.set_state(state["rng"]["shuffle"])
+        torch.set_rng_state(state["rng"]["torch"])
+        if device.type == "cuda" and "cuda" in state["rng"]:
+            torch.cuda.set_rng_state(state["rng"]["cuda"], device)
+        if len(state["plugins"]) != len(plugins):
+            raise ValueError(
+                f"{str(path)!r} was written with {len(state['plugins'])} plugins, not "
+                f"{len(plugins)}: resume with the same plugins"
+            )
+        for plugin, saved_plugin in zip(plugins, state["plugins"]):
+            if "state_dict" in saved_plugin:
+                plugin.load_state_dict(saved_plugin["state_dict"])
+            for k, v in saved_plugin.get("attrs", {}).items():
+                setattr(plugin, k, v)
+        history = [dict(h) for h in state["history"]]
+        return history, int(state["n_updates"]), int(state["epoch"]) + 1
+    except (KeyError, TypeError, RuntimeError) as e:
+        raise ValueError(
+            f"{str(resume)!r} has a damaged training state ({type(e).__name__}: {e}): start "
+            "afresh, or fine-tune from it with init_from="
+        ) from None
 
 
 def _load_init(model: WorldModel, init_from: str | os.PathLike | WorldModel) -> None:
@@ -84,6 +230,8 @@ def _load_init(model: WorldModel, init_from: str | os.PathLike | WorldModel) -> 
             f"{type(model).__name__}{model.config()}: fine-tune from a model of the same config"
         )
     model.load_state_dict(src.state_dict())
+    if getattr(src, "trained_on", None) is not None:
+        model.trained_on = src.trained_on
 
 
 def _image_grid(model: WorldModel, batch: Mapping[str, torch.Tensor]) -> np.ndarray:
@@ -117,6 +265,7 @@ def fit(
     progress_bar: bool = False,
     checkpoint: str | os.PathLike | None = None,
     init_from: str | os.PathLike | WorldModel | None = None,
+    resume: str | os.PathLike | None = None,
     callback: Callable[[int, dict[str, float], WorldModel], bool | None] | None = None,
     logger: Logger | None = None,
     dump_logs: bool | None = None,
@@ -143,12 +292,18 @@ def fit(
         (ignored when ``logger`` is given)
     :param tb_log_name: run name prefix
     :param progress_bar: show a tqdm bar over the steps
-    :param checkpoint: file the model is saved to (atomically) after every epoch
+    :param checkpoint: file the model is saved to (atomically) after every epoch, with all
+        ``resume`` needs: optimiser state, epoch and update counters, RNG states, plugin state
+        and the history so far (it also loads as a model with ``WorldModel.load``)
     :param init_from: a saved model's path, or a model, to fine-tune from (same class and config)
+    :param resume: a ``checkpoint`` file of an interrupted run of the same call: training goes on
+        after its last finished epoch and reaches the weights the uninterrupted run would have
+        (same seed, CPU); the returned history includes the earlier epochs. ``checkpoint``
+        defaults to this file
     :param callback: ``callback(epoch, metrics, model)`` after every epoch; ``False`` stops training
     :param logger: an SB3 ``Logger`` to record into (e.g. the agent's own)
     :param dump_logs: dump the logger after each epoch (default: only when fit made the logger)
-    :param max_grad_norm: clip the gradient norm to this value (``None``: no clipping)
+    :param max_grad_norm: clip the gradient norm to this positive value (``None``: no clipping)
     :param log_images: log reconstruction and prediction images each epoch
     :param verbose: 1 also prints the per-epoch table to stdout
     :return: one dict per epoch with ``epoch``, ``train/n_updates``, ``time/samples_per_s`` and the
@@ -156,10 +311,25 @@ def fit(
     """
     if not isinstance(model, WorldModel):
         raise TypeError(f"model={model!r} is not a ccmbrl WorldModel")
-    if int(epochs) < 1 or int(batch_size) < 1:
-        raise ValueError(f"epochs={epochs} and batch_size={batch_size} must be >= 1")
-    if not float(lr) > 0.0:
-        raise ValueError(f"lr={lr} must be > 0 (the paper uses 3e-4 for the pendulum)")
+    epochs = _whole(epochs, "epochs", "epochs=20")
+    batch_size = _whole(batch_size, "batch_size", "batch_size=256")
+    if isinstance(lr, bool) or not isinstance(lr, numbers.Real) or not 0.0 < lr < math.inf:
+        raise ValueError(f"lr={lr!r} must be a finite number > 0, e.g. lr=3e-4 (the paper's)")
+    if max_grad_norm is not None and (
+        isinstance(max_grad_norm, bool)
+        or not isinstance(max_grad_norm, numbers.Real)
+        or not 0.0 < max_grad_norm < math.inf
+    ):
+        raise ValueError(
+            f"max_grad_norm={max_grad_norm!r} must be a finite number > 0 (a negative maximum "
+            "flips the gradient, 0 stops learning): pass e.g. max_grad_norm=10, or None"
+        )
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
+        raise TypeError(f"seed={seed!r} must be an integer or None")
+    if resume is not None and init_from is not None:
+        raise ValueError(
+            "pass resume= (continue an interrupted run) or init_from= (fine-tune), not both"
+        )
     plugins = list(plugins) if isinstance(plugins, Iterable) else [plugins]
     for p in plugins:
         if not callable(p):
@@ -170,6 +340,13 @@ def fit(
     model.to(device)
     if init_from is not None:
         _load_init(model, init_from)
+    spec = _data_spec(dataset)
+    _check_compatible(model, spec)
+    resumed = _read_resume(resume, model) if resume is not None else None
+    if resumed is not None and checkpoint is None:
+        checkpoint = resume
+    with torch.no_grad():
+        model.prepare({k: v.to(device) for k, v in data.items()})
 
     gen = torch.Generator()
     gen.manual_seed(int(seed) if seed is not None else int(torch.randint(2**62, ()).item()))
@@ -178,6 +355,14 @@ def fit(
     # Adam's foreach path: fewer kernel launches per step (default on CPU in torch >= 2.x anyway)
     optimizer = torch.optim.Adam(model.parameters(), lr=float(lr), foreach=True)
     params = [p for p in model.parameters() if p.requires_grad]
+    settings = {
+        "n": n,
+        "batch_size": batch_size,
+        "lr": float(lr),
+        "seed": None if seed is None else int(seed),
+        "max_grad_norm": None if max_grad_norm is None else float(max_grad_norm),
+        "plugins": len(plugins),
+    }
 
     own_logger = logger is None and (tensorboard_log is not None or verbose >= 1)
     if own_logger:
@@ -188,13 +373,24 @@ def fit(
 
     steps_per_epoch = math.ceil(n / int(batch_size))
     history: list[dict[str, float]] = []
-    n_updates = 0
+    n_updates, start_epoch = 0, 1
+    if resumed is not None:
+        history, n_updates, start_epoch = _restore(
+            resumed, resume, model, optimizer, gen, plugins, settings, device
+        )
+    model.trained_on = spec if spec is not None else getattr(model, "trained_on", None)
+    backup = [torch.empty_like(p) for p in params]  # the last good parameters
+    saved = False
     bar = tqdm(
-        total=int(epochs) * steps_per_epoch, disable=not progress_bar, desc="fit", unit="step"
+        total=int(epochs) * steps_per_epoch,
+        initial=min(start_epoch - 1, int(epochs)) * steps_per_epoch,
+        disable=not progress_bar,
+        desc="fit",
+        unit="step",
     )
     model.train()
     try:
-        for epoch in range(1, int(epochs) + 1):
+        for epoch in range(start_epoch, int(epochs) + 1):
             t0, sums, seen = time.perf_counter(), {}, 0
             perm = torch.randperm(n, generator=gen)
             for start in range(0, n, int(batch_size)):
@@ -224,7 +420,17 @@ def fit(
                         f"({terms}); the model keeps its last good parameters: lower lr or β, "
                         "or pass max_grad_norm"
                     )
+                torch._foreach_copy_(backup, [p.detach() for p in params])
                 optimizer.step()
+                if not all(torch.isfinite(p).all() for p in params):
+                    with torch.no_grad():
+                        torch._foreach_copy_(params, backup)
+                    raise NonFiniteLossError(
+                        f"the parameters became NaN or inf at epoch {epoch}, update "
+                        f"{n_updates + 1} (loss {info['train/loss']:.4g}, grad norm "
+                        f"{info['train/grad_norm']:.4g}); the model keeps its last good "
+                        f"parameters: lower lr={lr!r}, or pass max_grad_norm"
+                    )
                 n_updates += 1
                 b = len(idx)
                 seen += b
@@ -243,7 +449,7 @@ def fit(
                     if k != "epoch":
                         logger.record(k, v)
                 logger.record("train/epoch", epoch)
-                if log_images:
+                if log_images and len(model.obs_shape) == 3:
                     model.eval()
                     grid = _image_grid(model, image_batch)
                     model.train()
@@ -255,9 +461,22 @@ def fit(
                 if dump_logs:
                     logger.dump(step=n_updates)
             if checkpoint is not None:
-                model.save(checkpoint)
+                state = {
+                    "epoch": epoch,
+                    "n_updates": n_updates,
+                    "history": history,
+                    "settings": settings,
+                    "optimizer": optimizer.state_dict(),
+                    "rng": _rng_state(gen, device),
+                    "plugins": [_plugin_state(p) for p in plugins],
+                }
+                model.save(checkpoint, training_state=state)
+                saved = True
             if callback is not None and callback(epoch, metrics, model) is False:
                 break
+        if resumed is not None and checkpoint is not None and not saved:
+            # resumed from a finished run: still leave a checkpoint where one was asked for
+            model.save(checkpoint, training_state=resumed["state"])
     finally:
         bar.close()
         model.eval()

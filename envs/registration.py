@@ -9,8 +9,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ccmbrl.envs.renderers import _check_size, get_renderer
-from ccmbrl.envs.wrappers import PixelObservation, _check_frames
+from ccmbrl.envs.renderers import get_renderer
+from ccmbrl.envs.wrappers import PixelObservation, _check_frames, _check_image_size
 
 # Where each base env keeps its integration step, so ``dt=`` is one argument away.
 DT_ATTRIBUTES: dict[str, str] = {"Pendulum-v1": "dt", "CartPole-v1": "tau", "Acrobot-v1": "dt"}
@@ -83,7 +83,7 @@ def register_pixel_env(
         (H, W)``, or a key of ``RENDERERS``
     :param kwargs: default keyword arguments of the base env (``dt=`` too, where supported)
     """
-    size = _check_size(size)
+    size = _check_image_size(size)
     frames = _check_frames(frames)
     if renderer is not None:
         get_renderer(renderer)  # fail now, not at gym.make

@@ -14,13 +14,63 @@ from gymnasium.wrappers import (
     ResizeObservation,
 )
 
-from ccmbrl.envs.renderers import _check_size, get_renderer, render_batch
+from ccmbrl.envs.renderers import Renderer, _check_size, get_renderer, render_batch
 
 
 def _check_frames(frames: Any) -> int:
     if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
         raise ValueError(f"frames={frames!r} must be an integer >= 1: pass e.g. frames=2")
     return int(frames)
+
+
+def _check_image_size(size: Any) -> tuple[int, int]:
+    """An image size ``(H, W)`` of two positive integers (no strings, floats or bools)."""
+    if isinstance(size, (str, bytes)) or not isinstance(size, (Sequence, np.ndarray)):
+        raise ValueError(
+            f"size={size!r} is not an (H, W) pair of integers: pass e.g. size=(48, 48)"
+        )
+    values = list(size)
+    if len(values) != 2 or not all(
+        isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_)) for v in values
+    ):
+        raise ValueError(
+            f"size={size!r} must be two integers (H, W) of pixels: pass e.g. size=(48, 48)"
+        )
+    return _check_size(values)
+
+
+class _CheckedRenderer:
+    """A user's renderer callable whose every image is checked (shape, finite, 0..255) → uint8."""
+
+    def __init__(self, fn: Callable[..., np.ndarray]) -> None:
+        self.fn = fn
+        self.__wrapped__ = fn
+        self.name = getattr(fn, "__qualname__", None) or repr(fn)
+
+    def __call__(self, state: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+        img = np.asarray(self.fn(state, size))
+        if img.shape != tuple(size):
+            raise ValueError(
+                f"renderer {self.name} returned an image of shape {img.shape} for size {size}: "
+                "return a grayscale (H, W) array"
+            )
+        if img.dtype == np.uint8:
+            return img
+        if not (np.issubdtype(img.dtype, np.integer) or np.issubdtype(img.dtype, np.floating)):
+            raise TypeError(
+                f"renderer {self.name} returned dtype {img.dtype}: return uint8 (H, W) intensities"
+            )
+        if not np.isfinite(img).all() or img.min() < 0 or img.max() > 255:
+            lo, hi = np.nanmin(img), np.nanmax(img)
+            raise ValueError(
+                f"renderer {self.name} returned values in [{lo}, {hi}] (or NaN/inf), outside "
+                "0..255: return uint8 (H, W) intensities, e.g. "
+                "np.clip(img, 0, 255).astype(np.uint8)"
+            )
+        return np.rint(img).astype(np.uint8)
+
+    def __repr__(self) -> str:
+        return f"checked({self.fn!r})"
 
 
 class PixelObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -49,7 +99,7 @@ class PixelObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         frames: int = 2,
         renderer: str | Callable[..., np.ndarray] | None = None,
     ) -> None:
-        self.size = _check_size(size)
+        self.size = _check_image_size(size)
         self.frames = _check_frames(frames)
         gym.utils.RecordConstructorArgs.__init__(
             self, size=self.size, frames=self.frames, renderer=renderer
@@ -57,6 +107,8 @@ class PixelObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         #: Gymnasium id of the base env, read before an outer ``gym.make`` renames the spec
         self.base_env_id: str | None = spec.id if (spec := env.unwrapped.spec) is not None else None
         self.renderer = None if renderer is None else get_renderer(renderer)
+        if self.renderer is not None and not isinstance(self.renderer, Renderer):
+            self.renderer = _CheckedRenderer(self.renderer)  # a user's callable: check its images
         if self.renderer is None:
             if env.render_mode != "rgb_array":
                 raise ValueError(
@@ -157,9 +209,20 @@ class PixelObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Step the env and push the new image onto the frame stack.
 
-        :param action: an action of the env's action space
+        :param action: an action of the env's action space (a NaN or inf one is refused before
+            it reaches the base env, whose state it would poison)
         :return: ``(obs, reward, terminated, truncated, info)`` with ``info["state"]``
         """
+        if isinstance(self.action_space, gym.spaces.Box):
+            try:
+                finite = bool(np.isfinite(np.asarray(action, dtype=np.float64)).all())
+            except (TypeError, ValueError):
+                finite = True  # not numeric: the base env explains
+            if not finite:
+                raise ValueError(
+                    f"action {action!r} contains NaN or inf: pass a finite action of "
+                    f"{self.action_space} (the env state is unchanged)"
+                )
         obs, reward, terminated, truncated, info = self.env.step(action)
         state = self._true_state()
         if self.renderer is not None:

@@ -31,6 +31,7 @@ EPISODE = 24  # short episodes so that a few dozen steps finish some (Monitor in
 SMALL_PLANNERS = {
     "random": dict(num_samples=16),
     "cem": dict(num_samples=16, num_elites=4, iterations=2),
+    "icem": dict(num_samples=16, num_elites=4, iterations=2),
     "mppi": dict(num_samples=16),
     "ilqr": dict(iterations=1),
 }
@@ -112,9 +113,9 @@ def test_goal_latent_and_default_horizon(trained: MPCAgent) -> None:
         expected = trained.world_model.encode(torch.as_tensor(goal_obs)[None]).mean[0]
     torch.testing.assert_close(trained.policy.goal_latent, expected)
     torch.testing.assert_close(trained.policy.cost.goal.reshape(-1), expected)
-    # horizon=None: planning.default_horizon for Pendulum-v1 at dt=0.05 looks 1 s ahead
+    # horizon=None: the task's default for Pendulum-v1 at dt=0.05 looks 2 s ahead
     agent = _agent(horizon=None)
-    assert agent.horizon == 20 and agent.policy.planner.horizon == 20
+    assert agent.horizon == 40 and agent.policy.planner.horizon == 40
 
 
 @pytest.mark.parametrize("planner", sorted(SMALL_PLANNERS))
@@ -128,8 +129,8 @@ def test_every_planner_acts_in_the_action_space(planner: str) -> None:
     assert action.shape == (1,) and agent.action_space.contains(action.astype(np.float32))
 
 
-@pytest.mark.parametrize("model", sorted(MODELS))
-def test_every_world_model(model: str) -> None:
+@pytest.mark.parametrize("model", sorted(set(MODELS) - {"MLP"}))  # MLP: state envs, below
+def test_every_pixel_world_model(model: str) -> None:
     agent = _agent(policy=model, learning_starts=8, train_freq=100)
     assert type(agent.world_model) is MODELS[model]
     agent.learn(12)
@@ -304,3 +305,42 @@ def test_load_onto_mismatched_env(trained: MPCAgent, tmp_path) -> None:
     )
     with pytest.raises(ValueError, match="Action spaces do not match"):
         MPCAgent.load(path, env=other_size)
+
+
+# -- state observations: the "MLP" model plans on the predicted return -----------------------------
+@pytest.mark.parametrize("env_id", ["Pendulum-v1", "CartPole-v1", "MountainCarContinuous-v0"])
+def test_mlp_agent_on_state_envs(env_id: str) -> None:
+    env = gym.make(env_id, max_episode_steps=EPISODE)
+    agent = MPCAgent(
+        "auto",
+        env,
+        horizon=4,
+        planner_kwargs=dict(num_samples=16, num_elites=4, iterations=2),
+        learning_starts=16,
+        train_freq=16,
+        n_epochs=1,
+        batch_size=16,
+        policy_kwargs=dict(hidden=16),
+        seed=0,
+        device="cpu",
+    )
+    assert type(agent.world_model).__name__ == "MLP"
+    assert agent.policy.objective_name == "return"
+    agent.learn(40)
+    assert agent._n_updates >= 1
+    obs, _ = env.reset(seed=1)
+    action, _ = agent.predict(obs, deterministic=True)
+    assert env.action_space.contains(
+        np.asarray(action, dtype=env.action_space.dtype).reshape(env.action_space.shape)
+        if env.action_space.shape
+        else int(action)
+    )
+    # the termination head follows the task's facts
+    assert agent.world_model.with_termination == (env_id != "Pendulum-v1")
+
+
+def test_quadratic_objective_needs_a_pixel_env() -> None:
+    with pytest.raises(ValueError, match="objective='return'"):
+        MPCAgent("MLP", "Pendulum-v1", objective="quadratic", seed=0, device="cpu")
+    with pytest.raises(ValueError, match="objective"):
+        MPCAgent("MLP", "Pendulum-v1", objective="bogus", seed=0, device="cpu")

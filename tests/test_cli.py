@@ -106,14 +106,16 @@ def test_sweep_budget_flags_reach_the_config(capsys, tmp_path, monkeypatch):
 
     def fake_run_sweep(env_id, betas, **kwargs):
         seen.update(kwargs, env_id=env_id, betas=betas)
-        return {"summary": [], "paths": {}}
+        return {"summary": [], "paths": {}, "reused": 0, "cells": 2, "wall_s": 1.0}
 
     monkeypatch.setattr(sweep, "run_sweep", fake_run_sweep)
     code, _, err = run(
         capsys, "sweep", "--env", "ccmbrl/PixelPendulum-v1", "--betas", "0,0.5", "--out",
         str(tmp_path / "s"), "--batch-size", "16", "--lr", "0.005", "--n-train", "123", "-q",
+        "--fresh", "--threads", "2",
     )  # fmt: skip
     assert code == 0, err
+    assert seen["fresh"] is True and seen["threads"] == 2
     cfg = seen["config"]
     assert (cfg.batch_size, cfg.lr, cfg.n_train) == (16, 0.005, 123)
     assert seen["betas"] == [0.0, 0.5]
@@ -123,3 +125,83 @@ def test_sweep_budget_flags_reach_the_config(capsys, tmp_path, monkeypatch):
     )
     assert code == 0, err
     assert (seen["config"].batch_size, seen["config"].lr) == (32, 2e-3)
+
+
+def test_version(capsys):
+    from ccmbrl import __version__
+
+    code, out, _ = run(capsys, "--version")
+    assert code == 0 and out.strip() == f"ccmbrl {__version__}"
+
+
+@pytest.mark.parametrize(
+    "name, expected",
+    [
+        ("train", ["(default: 20)", "(default: 0.0003)", "{models}", "(default: E2C)",
+                   "--seed SEED", "seed of data", "ln λmin W", "(default: log_det)"]),
+        ("evaluate", ["(default: cem)", "seed of the start"]),
+        ("collect", ["{uniform,rollout}", "(default: uniform)", "(default: 15000)"]),
+        ("sweep", ["{finetune,scratch}", "(default: finetune)", "--fresh", "{local,ray}"]),
+        ("demo", ["--threads N|auto", "(default: auto)", "(default: demo_out)"]),
+    ],
+)  # fmt: skip
+def test_help_shows_defaults_and_choices(capsys, name, expected):
+    code, out, _ = run(capsys, name, "--help")
+    assert code == 0
+    flat = " ".join(out.split())  # argparse wraps lines
+    from ccmbrl.models import MODELS
+    from ccmbrl.planning import PLANNERS
+
+    for text in expected:
+        text = text.replace("{models}", ", ".join(sorted(MODELS)))
+        assert text in flat, f"{text!r} missing from `ccmbrl {name} --help`"
+    if name == "evaluate":  # every registered planner is offered
+        assert ", ".join(sorted(PLANNERS)) in flat
+    assert "(default: None)" not in flat and "(default: False)" not in flat
+
+
+def test_model_and_planner_names_are_case_insensitive(capsys):
+    parser = cli.build_parser()
+    args = parser.parse_args(["train", "--env", "x", "--model", "e2c", "--out", "m.pt"])
+    assert args.model == "E2C"
+    args = parser.parse_args(["evaluate", "--env", "x", "--model", "m.pt", "--planner", "CEM"])
+    assert args.planner == "cem"
+    code, _, err = run(capsys, "train", "--env", "x", "--model", "e3c", "--out", "m.pt")
+    assert code == 2 and "invalid choice: 'e3c'" in err and "E2C" in err
+
+
+def test_threads_flag(capsys):
+    import torch
+
+    parser = cli.build_parser()
+    assert parser.parse_args(["demo"]).threads == "auto"
+    assert parser.parse_args(["demo", "--threads", "2"]).threads == 2
+    code, _, err = run(capsys, "demo", "--threads", "0")
+    assert code == 2 and "positive integer or 'auto'" in err
+    code, out, _ = run(
+        capsys, "evaluate", "--env", "ccmbrl/PixelPendulum-v1", "--model", "oracle",
+        "--protocol", "pendulum-balance", "--planner", "random", "--horizon", "2",
+        "--starts", "1", "--steps", "2", "-q", "--threads", "2",
+    )  # fmt: skip
+    assert code == 0 and torch.get_num_threads() == 2  # (conftest sets 1 again after the test)
+
+
+def test_demo_says_what_it_reused_and_gives_intervals(capsys, tmp_path, monkeypatch):
+    import ccmbrl.sweep as sweep
+
+    tiny = dict(n_train=64, n_eval_data=32, epochs_base=1, epochs_finetune=1, batch_size=32,
+                n_starts=3, eval_steps=3, n_pred=2, k_max=3)  # fmt: skip
+    monkeypatch.setattr(sweep, "DEMO", tiny)
+    argv = ["demo", "--out", str(tmp_path / "d"), "--workers", "1", "-q"]
+    code, out, err = run(capsys, *argv)
+    assert code == 0, err
+    assert "0 of 2 cells reused, 2 to compute" in out and "wall time" in out
+    row = next(line for line in out.splitlines() if line.startswith("| 0.5 |"))
+    assert row.count("[") >= 3  # MPC cost, Δ cost % and P(improvement) come with intervals
+    code, out, err = run(capsys, *argv)
+    assert code == 0 and "2 of 2 cells reused, 0 to compute" in out
+    monkeypatch.setattr(sweep, "DEMO", {**tiny, "n_train": 48})
+    code, out, err = run(capsys, *argv)
+    assert code == 2 and "n_train: 64 → 48" in err and "--fresh" in err
+    code, out, err = run(capsys, *argv, "--fresh")
+    assert code == 0 and "0 of 2 cells reused" in out

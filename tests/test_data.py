@@ -184,7 +184,8 @@ def test_save_load_round_trip_memmap_and_overwrite(pendulum_ds, tmp_path):
 
 def test_load_rejects_truncated_foreign_and_damaged(pendulum_ds, tmp_path):
     target = pendulum_ds[:20].save(tmp_path / "d")
-    with (target / "obs.memmap").open("r+b") as f:
+    data_dir = json.loads((target / HEADER_NAME).read_text())["data_dir"]
+    with (target / data_dir / "obs.memmap").open("r+b") as f:
         f.truncate(100)
     with pytest.raises(ValueError, match="truncated"):
         TransitionDataset.load(target)

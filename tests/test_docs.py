@@ -22,7 +22,8 @@ API = ROOT / "docs" / "api.md"
 MODULES = [
     "ccmbrl.envs", "ccmbrl.data", "ccmbrl.models", "ccmbrl.control", "ccmbrl.losses",
     "ccmbrl.training", "ccmbrl.planning", "ccmbrl.agents", "ccmbrl.compare",
-    "ccmbrl.evaluation", "ccmbrl.report", "ccmbrl.sweep", "ccmbrl.cli",
+    "ccmbrl.evaluation", "ccmbrl.stats", "ccmbrl.report", "ccmbrl.sweep", "ccmbrl.threads",
+    "ccmbrl.cli",
 ]  # fmt: skip
 
 

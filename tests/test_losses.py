@@ -6,6 +6,10 @@ import torch
 from ccmbrl.control import log_det_gramian, log_min_eig_gramian
 from ccmbrl.losses import ControllabilityLoss, controllability_metrics
 from ccmbrl.models import E2C, MODELS, WorldModel
+from ccmbrl.models.nets import ConvWorldModel
+
+# The E2C-family (conv encoder / decoder) models; MLP and FrameAE: tests/test_control_models.py
+CONV_MODELS = sorted(n for n, c in MODELS.items() if issubclass(c, ConvWorldModel))
 
 SMALL = (2, 16, 16)
 
@@ -22,7 +26,7 @@ def _setup(name, seed=0, **kw):
     return model, batch, z
 
 
-@pytest.mark.parametrize("name", sorted(MODELS))
+@pytest.mark.parametrize("name", CONV_MODELS)
 @pytest.mark.parametrize("criterion", ["log_det", "log_min_eig"])
 @pytest.mark.parametrize("jacobian", [None, "autograd"])
 def test_value_info_and_gradient(name, criterion, jacobian):

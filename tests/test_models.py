@@ -6,6 +6,10 @@ import pytest
 import torch
 
 from ccmbrl.models import AE, E2C, MODELS, WorldModel, model_class, register_model
+from ccmbrl.models.nets import ConvWorldModel
+
+# The E2C-family (conv encoder / decoder) models; MLP and FrameAE: tests/test_control_models.py
+CONV_MODELS = sorted(n for n, c in MODELS.items() if issubclass(c, ConvWorldModel))
 
 SMALL = (2, 16, 16)  # generic architecture, fast
 
@@ -41,7 +45,7 @@ def test_registry_has_both_models():
         register_model(dict)
 
 
-@pytest.mark.parametrize("name", sorted(MODELS))
+@pytest.mark.parametrize("name", CONV_MODELS)
 @pytest.mark.parametrize(
     "obs_shape,arch,n",
     [((2, 48, 48), "pendulum", 2), ((2, 80, 80), "cartpole", 4), ((3, 20, 28), "generic", 4)],
@@ -65,7 +69,7 @@ def test_interface_shapes_and_presets(name, obs_shape, arch, n):
     assert A.shape == (3, n, n) and B.shape == (3, n, 1)
 
 
-@pytest.mark.parametrize("name", sorted(MODELS))
+@pytest.mark.parametrize("name", CONV_MODELS)
 def test_loss_reports_every_term_and_z(name):
     torch.manual_seed(0)
     model = MODELS[name](SMALL, 2)
@@ -92,7 +96,7 @@ def test_e2c_loss_terms():
     assert info["train/model_loss"] == pytest.approx(total, rel=1e-4)
 
 
-@pytest.mark.parametrize("name", sorted(MODELS))
+@pytest.mark.parametrize("name", CONV_MODELS)
 def test_default_autograd_linearize_matches_finite_differences(name):
     torch.manual_seed(0)
     model = MODELS[name](SMALL, 2, latent_dim=3).double()
@@ -125,7 +129,7 @@ def test_e2c_jacobian_sources(form):
     assert (A_auto - A_head).abs().max() > 1e-3
 
 
-@pytest.mark.parametrize("name", sorted(MODELS))
+@pytest.mark.parametrize("name", CONV_MODELS)
 def test_save_load_roundtrip(name, tmp_path):
     torch.manual_seed(0)
     kw = {"transition_form": "rank1", "jacobian": "autograd", "lam": 1.0} if name == "E2C" else {}
@@ -152,7 +156,7 @@ class _PixelEnv(gym.Env):
         self.action_space = action_space
 
 
-@pytest.mark.parametrize("name", sorted(MODELS))
+@pytest.mark.parametrize("name", CONV_MODELS)
 def test_for_spaces_and_for_env(name):
     cls = MODELS[name]
     box = gym.spaces.Box(-2.0, 2.0, (1,), np.float32)
@@ -172,7 +176,7 @@ def test_for_env_id():
     assert model.lam == 0.45 and model.architecture == "pendulum"
 
 
-@pytest.mark.parametrize("name", sorted(MODELS))
+@pytest.mark.parametrize("name", CONV_MODELS)
 def test_bad_input(name):
     cls = MODELS[name]
     model = cls(SMALL, 1)

@@ -24,10 +24,11 @@ from ccmbrl.planning import (
 SMALL = {
     "random": {"num_samples": 300},
     "cem": {"num_samples": 100, "num_elites": 10, "iterations": 3},
+    "icem": {"num_samples": 100, "num_elites": 10, "iterations": 3},
     "mppi": {"num_samples": 100, "temperature": 0.1},
     "ilqr": {"iterations": 5},
 }
-SAMPLERS = ["random", "cem", "mppi"]
+SAMPLERS = ["random", "cem", "icem", "mppi"]
 
 
 def small(name, **kw):
@@ -336,12 +337,13 @@ def test_make_planner():
 def test_goals_and_horizons():
     np.testing.assert_array_equal(goal_state_for("Pendulum-v1"), np.zeros(2))
     np.testing.assert_array_equal(goal_state_for("CartPole-v1"), np.zeros(4))
-    assert default_horizon("Pendulum-v1") == 20
-    assert default_horizon("Pendulum-v1", 0.05) == 20
-    assert default_horizon("Pendulum-v1", 0.1) == 10
+    # 2 s ahead for the pendulum (docs/planners.md), 10 steps for the cart-pole
+    assert default_horizon("Pendulum-v1") == 40
+    assert default_horizon("Pendulum-v1", 0.05) == 40
+    assert default_horizon("Pendulum-v1", 0.1) == 20
     assert default_horizon("CartPole-v1") == 10
-    with pytest.raises(ValueError, match="MountainCar"):
-        goal_state_for("MountainCar-v0")
+    with pytest.raises(ValueError, match="NoSuchEnv"):
+        goal_state_for("NoSuchEnv-v0")
     with pytest.raises(ValueError, match="dt"):
         default_horizon("Pendulum-v1", 0.0)
 

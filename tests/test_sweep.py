@@ -1,13 +1,15 @@
-"""Tests of ccmbrl.sweep: protocols, resumability, the report files, the Ray backend."""
+"""Tests of ccmbrl.sweep: protocols, honest caches, the report files, the Ray backend."""
 
 import csv
 import json
 import math
+import os
 
 import pytest
 
 from ccmbrl import sweep
-from ccmbrl.sweep import make_config, mean_ci, parse_betas, run_sweep, summarize
+from ccmbrl.report import summarize
+from ccmbrl.sweep import CacheMismatchError, make_config, parse_betas, run_sweep
 
 ENV = "ccmbrl/PixelPendulum-v1"
 
@@ -51,25 +53,33 @@ def test_presets():
         make_config(ENV, epochs=3)
 
 
-def test_mean_ci_t_based():
-    m, h = mean_ci([1.0, 2.0, 3.0])
-    assert m == 2.0 and h == pytest.approx(4.302653 / math.sqrt(3), rel=1e-5)
-    m1, h1 = mean_ci([5.0])
-    assert m1 == 5.0 and math.isnan(h1)
-
-
-def test_summarize_paired_difference():
+def test_summarize_paired_iqm_and_probability_of_improvement():
     rows = [
-        {"beta": 0.0, "seed": 0, "mpc_cost": 10.0},
-        {"beta": 0.0, "seed": 1, "mpc_cost": 20.0},
-        {"beta": 0.5, "seed": 0, "mpc_cost": 9.0},
-        {"beta": 0.5, "seed": 1, "mpc_cost": 18.0},
+        {"beta": 0.0, "seed": 0, "mpc_cost": 10.0, "mpc_cost_per_start": [10.0, 10.0, 10.0]},
+        {"beta": 0.0, "seed": 1, "mpc_cost": 20.0, "mpc_cost_per_start": [20.0, 20.0, 20.0]},
+        {"beta": 0.5, "seed": 0, "mpc_cost": 9.0, "mpc_cost_per_start": [9.0, 9.0, 9.0]},
+        {"beta": 0.5, "seed": 1, "mpc_cost": 18.0, "mpc_cost_per_start": [18.0, 18.0, 18.0]},
     ]
     s = {e["beta"]: e for e in summarize(rows, ["mpc_cost"])}
-    assert s[0.5]["mpc_cost"] == 13.5 and s[0.5]["mpc_cost_diff"] == -1.5
+    assert s[0.5]["episodes"] == 6 and s[0.5]["n"] == 2
+    # IQM of 6 episodes: cut one from each end -> mean of (9, 9, 18, 18)
+    assert s[0.5]["mpc_cost"] == pytest.approx(13.5)
     assert s[0.5]["mpc_cost_rel"] == pytest.approx(-10.0)  # paired: -10% on each seed
-    assert s[0.5]["mpc_cost_rel_ci"] == pytest.approx(0.0)
-    assert s[0.0]["mpc_cost_diff"] == 0.0
+    assert s[0.5]["mpc_cost_rel_lo"] <= -10.0 <= s[0.5]["mpc_cost_rel_hi"]
+    assert s[0.5]["p_improve"] == 1.0 and s[0.0]["p_improve"] == 0.5  # ties count ½
+    assert s[0.0]["mpc_cost_rel"] == 0.0
+
+
+def test_one_seed_still_gets_an_interval_over_start_states():
+    rows = [
+        {"beta": 0.0, "seed": 0, "mpc_cost": 10.0, "mpc_cost_per_start": [8.0, 10.0, 12.0, 9.0]},
+        {"beta": 0.5, "seed": 0, "mpc_cost": 9.0, "mpc_cost_per_start": [7.0, 10.0, 10.0, 8.0]},
+    ]
+    e = summarize(rows)[1]
+    assert e["n"] == 1 and e["episodes"] == 4
+    assert math.isfinite(e["mpc_cost_rel_lo"]) and e["mpc_cost_rel_lo"] < e["mpc_cost_rel_hi"]
+    assert e["p_improve"] == pytest.approx((1 + 0.5 + 1 + 1) / 4)
+    assert math.isnan(e["log_det_W_lo"])  # one model per seed: no interval from one seed
 
 
 def test_finetune_sweep_outputs(finetune_sweep):
@@ -84,7 +94,8 @@ def test_finetune_sweep_outputs(finetune_sweep):
         assert c in cols
     assert all(math.isfinite(float(r["mpc_cost"])) for r in rows)
     summary = (out / "summary.md").read_text()
-    assert "| 0.5 | 1 |" in summary and "StateOracle" in summary
+    assert "| 0.5 | 1 | 1 |" in summary and "StateOracle" in summary
+    assert "0 of 2 cells reused" in summary and "s training" in summary
     for name in ["beta_sweep.png", "strip.png", "oracle.json", "config.json"]:
         assert (out / name).stat().st_size > 0
     runs = sorted(p.name for p in (out / "runs").iterdir())
@@ -93,9 +104,10 @@ def test_finetune_sweep_outputs(finetune_sweep):
     assert set(result["paths"]) >= {"results", "summary", "figure", "strip"}
 
 
-def test_sweep_resumes_without_recomputing(finetune_sweep, monkeypatch):
+def test_sweep_resumes_without_recomputing(finetune_sweep, monkeypatch, capsys):
     out, result = finetune_sweep
     before = (out / "cells" / "beta0.5_seed0.json").read_text()
+    own = {r["beta"]: (r["train_s"], r["eval_s"]) for r in result["rows"]}
 
     def boom(spec):
         raise AssertionError(f"cell {spec['beta']} recomputed")
@@ -105,8 +117,99 @@ def test_sweep_resumes_without_recomputing(finetune_sweep, monkeypatch):
     again = run_sweep(
         ENV, [0.0, 0.5], seeds=1, out=out, config=tiny_config(), workers=1, progress_bar=False
     )
+    assert "2 of 2 cells reused" in capsys.readouterr().out
+    assert again["reused"] == 2 and again["cells"] == 2
     assert (out / "cells" / "beta0.5_seed0.json").read_text() == before
     assert [r["mpc_cost"] for r in again["rows"]] == [r["mpc_cost"] for r in result["rows"]]
+    # each cell keeps its own wall time, not the (near-zero) time of the run that reused it
+    assert {r["beta"]: (r["train_s"], r["eval_s"]) for r in again["rows"]} == own
+    assert "2 of 2 cells reused" in (out / "summary.md").read_text()
+
+
+def test_cells_carry_the_hash_of_their_settings(finetune_sweep):
+    out, _ = finetune_sweep
+    row = json.loads((out / "cells" / "beta0.5_seed0.json").read_text())
+    want = sweep.cell_settings(tiny_config(), "finetune", 0.5, 0)
+    assert row["settings"] == want and row["settings_hash"] == sweep.settings_hash(want)
+    assert len(row["mpc_cost_per_start"]) == tiny_config().n_starts
+    for meta in ["data/train_seed0.settings.json", "models/seed0/base.json"]:
+        assert json.loads((out / meta).read_text())["hash"]
+
+
+def test_other_settings_are_refused_naming_them(finetune_sweep, monkeypatch):
+    out, _ = finetune_sweep
+    monkeypatch.setattr(sweep, "run_cell", lambda spec: pytest.fail("must refuse before work"))
+    before = (out / "config.json").read_text()
+    with pytest.raises(CacheMismatchError, match=r"n_train: 64 → 48.*--fresh") as err:
+        run_sweep(ENV, [0.0, 0.5], seeds=1, out=out, config=tiny_config(n_train=48),
+                  workers=1, progress_bar=False)  # fmt: skip
+    assert "epochs" not in str(err.value)  # only the settings that differ are named
+    assert (out / "config.json").read_text() == before  # nothing rewritten to claim otherwise
+
+
+def test_fresh_recomputes_only_what_differs(tmp_path, capsys):
+    cfg = tiny_config(epochs_finetune=1)
+    kw = dict(seeds=1, out=tmp_path, protocol="finetune", workers=1, oracle=False,
+              progress_bar=False)  # fmt: skip
+    run_sweep(ENV, [0.0, 0.5], config=cfg, **kw)
+    base = (tmp_path / "models" / "seed0" / "base.json").read_text()
+    capsys.readouterr()
+    with pytest.raises(CacheMismatchError, match=r"epochs_finetune: 1 → 2"):
+        run_sweep(ENV, [0.0, 0.5], config=tiny_config(epochs_finetune=2), **kw)
+    res = run_sweep(ENV, [0.0, 0.5], config=tiny_config(epochs_finetune=2), fresh=True, **kw)
+    assert "0 of 2 cells reused" in capsys.readouterr().out and res["reused"] == 0
+    # the base model's settings did not change: it was kept
+    assert (tmp_path / "models" / "seed0" / "base.json").read_text() == base
+    row = json.loads((tmp_path / "cells" / "beta0.5_seed0.json").read_text())
+    assert row["settings"]["epochs_finetune"] == 2
+
+
+def test_old_cells_without_settings_are_refused(tmp_path):
+    cfg = tiny_config()
+    run_sweep(ENV, [0.0], seeds=1, out=tmp_path, protocol="scratch", config=cfg, workers=1,
+              oracle=False, progress_bar=False)  # fmt: skip
+    path = tmp_path / "cells" / "beta0_seed0.json"
+    row = json.loads(path.read_text())
+    del row["settings"]
+    path.write_text(json.dumps(row))
+    with pytest.raises(CacheMismatchError, match="no recorded settings"):
+        run_sweep(ENV, [0.0], seeds=1, out=tmp_path, protocol="scratch", config=cfg, workers=1,
+                  oracle=False, progress_bar=False)  # fmt: skip
+
+
+def test_eval_is_logged_on_the_runs_update_axis(finetune_sweep):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out, _ = finetune_sweep
+    acc = EventAccumulator(str(out / "runs" / "beta0.5_seed0"))
+    acc.Reload()
+    updates = [e.step for e in acc.Scalars("train/n_updates")]
+    evals = [e.step for e in acc.Scalars("eval/mpc_cost")]
+    assert evals == [max(updates)]  # the evaluation sits after the run's last update
+
+
+def test_progress_counts_epochs_and_evaluations(tmp_path, monkeypatch):
+    seen = []
+
+    class Bar:
+        def __init__(self, total=None, **kw):
+            seen.append(["total", total])
+
+        def update(self, n=1):
+            seen.append(n)
+
+        def set_postfix_str(self, text):
+            pass
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr("tqdm.auto.tqdm", Bar)
+    cfg = tiny_config(epochs_base=2, epochs_finetune=1)
+    run_sweep(ENV, [0.0, 0.5], seeds=1, out=tmp_path, config=cfg, workers=1, oracle=False,
+              progress_bar=True, verbose=0)  # fmt: skip
+    total = 2 + 2 * (1 + 1)  # base epochs, then (epochs + evaluation) per cell
+    assert seen[0] == ["total", total] and sum(x for x in seen[1:]) == total
 
 
 def test_scratch_protocol_and_resume_of_a_missing_cell(tmp_path):
@@ -118,6 +221,7 @@ def test_scratch_protocol_and_resume_of_a_missing_cell(tmp_path):
     res = run_sweep(ENV, [0.0, 0.05], seeds=1, out=tmp_path, protocol="scratch", config=cfg,
                     workers=1, oracle=False, progress_bar=False)  # fmt: skip
     assert [r["beta"] for r in res["rows"]] == [0.0, 0.05]
+    first.pop("settings")  # rows handed to the report carry the hash, not the whole settings
     assert res["rows"][0] == first  # the finished cell was kept, only β = 0.05 was run
 
 
@@ -132,8 +236,13 @@ def test_run_sweep_rejects_bad_input(tmp_path):
 
 @pytest.mark.slow
 def test_ray_backend_on_local_two_cpu_ray(tmp_path):
-    ray = pytest.importorskip("ray")
-    pytest.importorskip("ray.tune")
+    # Ray is an opt-in extra (ccmbrl[ray]); CI (.ci/run) installs it and sets CCMBRL_REQUIRE_RAY
+    if os.environ.get("CCMBRL_REQUIRE_RAY"):
+        import ray
+        import ray.tune  # noqa: F401
+    else:
+        ray = pytest.importorskip("ray")
+        pytest.importorskip("ray.tune")
     try:
         res = run_sweep(ENV, [0.0, 0.5], seeds=1, out=tmp_path, config=tiny_config(),
                         protocol="scratch", backend="ray", workers=2, oracle=False,
@@ -142,3 +251,45 @@ def test_ray_backend_on_local_two_cpu_ray(tmp_path):
         ray.shutdown()
     assert [(r["beta"], r["seed"]) for r in res["rows"]] == [(0.0, 0), (0.5, 0)]
     assert (tmp_path / "results.csv").exists() and any((tmp_path / "ray").iterdir())
+
+
+def test_report_does_not_import_the_sweep_nor_know_its_layout():
+    import ast
+    from pathlib import Path
+
+    from ccmbrl import report
+
+    tree = ast.parse(Path(report.__file__).read_text())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)} | {
+        a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names
+    }
+    assert not any(m and m.startswith("ccmbrl.sweep") for m in imported)
+    text = Path(report.__file__).read_text()
+    for folder in ("models", "cells", "data", "runs"):  # the folder layout is the sweep's
+        assert f'/ "{folder}"' not in text
+
+
+def test_beta_sweep_figure_has_legend_seed_count_and_a_tick_per_beta(monkeypatch, tmp_path):
+    import ccmbrl.evaluation as ev
+    from ccmbrl.report import plot_beta_sweep
+
+    figs = []
+    monkeypatch.setattr(ev, "save_figure", lambda fig, path: figs.append(fig) or path)
+    rows = [
+        {"beta": b, "seed": s, "mpc_cost": 10.0 + b + s, "log_min_eig_W": -5.0 + b,
+         "mpc_cost_per_start": [10.0 + b + s, 11.0 + b]}
+        for b in (0.0, 0.0005, 0.5, 5.0) for s in (0, 1, 2)
+    ]  # fmt: skip
+    plot_beta_sweep(summarize(rows), tmp_path / "b.png", title="pendulum")
+    ax = figs[0].axes[0]
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert any("MPC cost" in t for t in labels) and any("λmin" in t for t in labels)
+    assert "3 seeds" in ax.get_title() and "IQM" in ax.get_title()
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["0", "0.0005", "0.5", "5"]
+
+
+def test_settings_compare_as_they_read_back_from_json():
+    cfg = tiny_config(planner_kwargs={"num_samples": 8, "shape": (2, 3)})
+    s = sweep.cell_settings(cfg, "finetune", 0.5, 0)
+    assert s == json.loads(json.dumps(s)) and s["planner_kwargs"]["shape"] == [2, 3]
+    assert sweep.settings_hash(s) == sweep.settings_hash(dict(reversed(list(s.items()))))

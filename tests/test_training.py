@@ -9,7 +9,11 @@ from stable_baselines3.common.logger import configure
 from ccmbrl.data import TransitionDataset, collect
 from ccmbrl.losses import ControllabilityLoss
 from ccmbrl.models import AE, E2C, MODELS, WorldModel
+from ccmbrl.models.nets import ConvWorldModel
 from ccmbrl.training import NonFiniteLossError, evaluate, fit
+
+# The E2C-family (conv encoder / decoder) models; MLP and FrameAE: tests/test_control_models.py
+CONV_MODELS = sorted(n for n, c in MODELS.items() if issubclass(c, ConvWorldModel))
 
 SMALL = (2, 16, 16)
 BOX = gym.spaces.Box(-2.0, 2.0, (1,), np.float32)
@@ -38,7 +42,7 @@ def _params(model):
     return torch.cat([p.detach().flatten().clone() for p in model.parameters()])
 
 
-@pytest.mark.parametrize("name", sorted(MODELS))
+@pytest.mark.parametrize("name", CONV_MODELS)
 def test_fit_history_and_determinism(name):
     ds = _tiny()
     runs = []

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
@@ -13,7 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ccmbrl._atomic import atomic_open
+from ccmbrl._atomic import DIGEST, atomic_open, payload_digest
 
 #: Registered world-model classes by name (``"E2C"``, ``"AE"``, …), used by :meth:`WorldModel.load`
 #: and by anything that builds a model from a name (the agent, the CLI, the sweep).
@@ -55,6 +57,74 @@ def model_class(name: str) -> type[WorldModel]:
 def _checkpoint_path(path: str | os.PathLike) -> Path:
     path = Path(path)
     return path if path.suffix else path.with_suffix(".pt")
+
+
+def _is_agent_zip(path: Path) -> bool:
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = set(z.namelist())
+    except (zipfile.BadZipFile, OSError):
+        return False
+    return "data" in names and "policy.pth" in names
+
+
+def read_checkpoint(path: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
+    """Read and verify a file written by :meth:`WorldModel.save`, without unpickling objects.
+
+    :param path: the file (``.pt`` is tried when ``path`` has no suffix and does not exist)
+    :return: ``(path, payload)``; the payload's checksum (when it has one) is verified
+    """
+    path = Path(path)
+    if not path.exists():
+        path = _checkpoint_path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no saved world model at {str(path)!r}: pass a path from save()")
+    if _is_agent_zip(path):
+        raise ValueError(
+            f"{str(path)!r} is an agent zip (MPCAgent.save / SB3), not a world-model file: load "
+            "it with MPCAgent.load(path) and use agent.world_model, or pass a file from "
+            "WorldModel.save"
+        )
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        if "unsupported global" not in str(e).lower():  # not a pickled object: garbage
+            raise ValueError(
+                f"{str(path)!r} is not a readable world-model file (not a torch file, or damaged): "
+                "pass a file written by WorldModel.save"
+            ) from None
+        # (torch's message suggests weights_only=False: that would run code from the file)
+        raise ValueError(
+            f"{str(path)!r} is not a ccmbrl world-model file: it holds Python objects other than "
+            "tensors and plain values, which ccmbrl never unpickles; pass a file written by "
+            "WorldModel.save"
+        ) from None
+    except Exception as e:  # torch's zip reader, truncated files, …
+        detail = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+        if "weights_only" in detail:
+            detail = type(e).__name__
+        raise ValueError(
+            f"{str(path)!r} is not a readable world-model file ({detail}): it is damaged, "
+            "truncated or of another format; pass a file written by WorldModel.save"
+        ) from None
+    if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
+        raise ValueError(
+            f"{str(path)!r} is not a ccmbrl world-model file written by save() (a torch file of "
+            "another kind): pass a file written by WorldModel.save"
+        )
+    missing = [k for k in ("class", "config", "state_dict") if k not in payload]
+    if missing or not isinstance(payload["state_dict"], dict):
+        raise ValueError(f"{str(path)!r} lacks {missing or ['state_dict']}: save the model again")
+    checksum = payload.pop("checksum", None)
+    if checksum is not None:  # files from before checksums load unverified
+        algo, _, want = str(checksum).partition(":")
+        got = payload_digest(payload) if algo == DIGEST else None
+        if got != want:
+            raise ValueError(
+                f"{str(path)!r} fails its checksum ({algo} of the stored weights and settings "
+                "differs): the file was modified or damaged; save or copy it again"
+            )
+    return path, payload
 
 
 def space_action_dim(space: gym.Space) -> int:
@@ -128,18 +198,24 @@ class WorldModel(nn.Module):
     Actions inside a model are already in model space (Box scaled to [-1, 1], Discrete one-hot);
     see :func:`to_model_action`.
 
-    :param obs_shape: observation shape ``(frames, H, W)``
+    Models that plan on the env's own objective also implement :meth:`reward` (and set
+    :attr:`has_reward`), and, for envs that terminate, :meth:`continuation`.
+
+    :param obs_shape: observation shape: ``(frames, H, W)`` for pixels, ``(d,)`` for states
     :param action_dim: model-side action size ``m``
     :param latent_dim: latent size ``n``
     """
 
+    #: Whether :meth:`reward` is implemented (planning on the predicted return is possible).
+    has_reward: bool = False
+
     def __init__(self, obs_shape: tuple[int, ...], action_dim: int, latent_dim: int) -> None:
         super().__init__()
         obs_shape = tuple(int(s) for s in obs_shape)
-        if len(obs_shape) != 3 or min(obs_shape) <= 0:
+        if not obs_shape or min(obs_shape) <= 0:
             raise ValueError(
-                f"obs_shape={obs_shape} is not a (frames, H, W) shape of positive sizes: "
-                "pass the pixel env's observation_space.shape"
+                f"obs_shape={obs_shape} is not a shape of positive sizes: pass the env's "
+                "observation_space.shape ((frames, H, W) for a pixel env, (d,) for a state env)"
             )
         if int(action_dim) <= 0 or int(latent_dim) <= 0:
             raise ValueError(
@@ -187,6 +263,40 @@ class WorldModel(nn.Module):
         """
         raise NotImplementedError
 
+    # -- optional heads ------------------------------------------------------------------------
+    def reward(self, z: torch.Tensor, a: torch.Tensor, z_next: torch.Tensor) -> torch.Tensor:
+        """Predicted env reward of the step ``z --a--> z_next``, shape ``(...)``.
+
+        :param z: latents ``(..., n)``
+        :param a: model-space actions ``(..., m)``
+        :param z_next: next latents ``(..., n)``
+        :return: rewards
+        """
+        raise NotImplementedError(
+            f"{type(self).__name__} has no reward head: plan with a QuadraticCost instead"
+        )
+
+    def continuation(
+        self, z: torch.Tensor, a: torch.Tensor, z_next: torch.Tensor
+    ) -> torch.Tensor | None:
+        """Predicted probability that the step ``z --a--> z_next`` does not terminate, ``(...)``.
+
+        :param z: latents ``(..., n)``
+        :param a: model-space actions ``(..., m)``
+        :param z_next: next latents ``(..., n)``
+        :return: probabilities, or ``None`` for a model that never predicts termination
+        """
+        return None
+
+    def prepare(self, data: Mapping[str, torch.Tensor]) -> None:
+        """Called by :func:`ccmbrl.training.fit` once before training with the whole dataset
+        (``obs``, ``action``, ``next_obs``, ``reward``, ``terminated`` tensors), e.g. to set
+        input normalisation. The default does nothing.
+
+        :param data: the dataset's tensors
+        """
+        return None
+
     # -- defaults ------------------------------------------------------------------------------
     def linearize(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Local linearisation ``A = ∂f/∂z`` (..., n, n) and ``B = ∂f/∂a`` (..., n, m).
@@ -212,7 +322,8 @@ class WorldModel(nn.Module):
     def preprocess(self, obs: torch.Tensor) -> torch.Tensor:
         """Observations as float32 in [0, 1] on the model's device, with a clear error on bad input.
 
-        :param obs: uint8 (scaled by 1/255) or float observations ``(..., F, H, W)``
+        :param obs: uint8 (scaled by 1/255) or float observations ``(..., F, H, W)``; float
+            images must already lie in [0, 1]
         :return: float32 tensor
         """
         obs = torch.as_tensor(obs)
@@ -231,6 +342,13 @@ class WorldModel(nn.Module):
             raise ValueError(
                 "observations contain NaN or inf: check the data or the env's renderer"
             )
+        if len(self.obs_shape) == 3 and obs.numel():  # images: floats are intensities in [0, 1]
+            lo, hi = obs.min().item(), obs.max().item()
+            if lo < 0.0 or hi > 1.0:
+                raise ValueError(
+                    f"float image observations must lie in [0, 1], got values in [{lo:.4g}, "
+                    f"{hi:.4g}]: pass the env's uint8 images, or divide 0..255 floats by 255"
+                )
         return obs
 
     @property
@@ -248,6 +366,16 @@ class WorldModel(nn.Module):
         }
 
     # -- construction from an env ---------------------------------------------------------------
+    @classmethod
+    def task_defaults(cls, task: Any) -> dict[str, Any]:
+        """Constructor arguments this model takes from a task's facts (:class:`ccmbrl.tasks.Task`),
+        e.g. a termination head for envs that terminate. The default takes none.
+
+        :param task: the env's task, or ``None`` when the env has no registered task
+        :return: keyword arguments (the user's own arguments override them)
+        """
+        return {}
+
     @classmethod
     def for_spaces(cls, observation_space: gym.Space, action_space: gym.Space, **kwargs: Any):
         """Build the model for a pixel observation space and an action space.
@@ -294,13 +422,19 @@ class WorldModel(nn.Module):
         return cls.for_spaces(obs_space, act_space, **kwargs)
 
     # -- persistence ---------------------------------------------------------------------------
-    def save(self, path: str | os.PathLike) -> Path:
+    def save(
+        self, path: str | os.PathLike, *, training_state: Mapping[str, Any] | None = None
+    ) -> Path:
         """Write the model to one file (``.pt`` added when ``path`` has no suffix), atomically.
 
-        The file holds the registered class name, :meth:`config` as a JSON string and the state
-        dict, so :meth:`load` needs no unpickling of arbitrary objects.
+        The file holds the registered class name, :meth:`config` and :attr:`trained_on` as JSON
+        strings, the state dict and a BLAKE2b checksum of all of it, so :meth:`load` needs no
+        unpickling of arbitrary objects and detects a damaged file. The file is written to a
+        temporary name and renamed: a crash mid-save leaves the previous file intact.
 
         :param path: destination file
+        :param training_state: tensors and plain values to resume training from (written by
+            :func:`ccmbrl.training.fit`'s ``checkpoint``; ignored by :meth:`load`)
         :return: the path written
         """
         name = next((k for k, v in MODELS.items() if v is type(self)), None)
@@ -311,12 +445,16 @@ class WorldModel(nn.Module):
             )
         path = _checkpoint_path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        payload = {
+        payload: dict[str, Any] = {
             "format": _FORMAT,
             "class": name,
             "config": json.dumps(self.config()),
+            "trained_on": json.dumps(getattr(self, "trained_on", None)),
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
         }
+        if training_state is not None:
+            payload["training_state"] = dict(training_state)
+        payload["checksum"] = f"{DIGEST}:{payload_digest(payload)}"
         with atomic_open(path, "wb") as f:
             torch.save(payload, f)
         return path
@@ -325,26 +463,44 @@ class WorldModel(nn.Module):
     def load(cls, path: str | os.PathLike, device: torch.device | str = "cpu") -> WorldModel:
         """Rebuild a saved model (any registered class) from :meth:`save`'s file.
 
+        Loading is safe for untrusted files: the file is read with ``torch.load(...,
+        weights_only=True)`` (tensors and plain values only), and its checksum is verified.
+        Anything else — an agent zip, a foreign or damaged file — raises a ``ValueError`` naming
+        the file and the problem.
+
         :param path: the file (``.pt`` is tried when ``path`` has no suffix and does not exist)
         :param device: device to put the model on
         :return: the model, in eval mode
         """
-        path = Path(path)
-        if not path.exists():
-            path = _checkpoint_path(path)
-        if not path.is_file():
-            raise FileNotFoundError(
-                f"no saved world model at {str(path)!r}: pass a path from save()"
-            )
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-        if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
-            raise ValueError(f"{str(path)!r} is not a ccmbrl world-model file written by save()")
+        path, payload = read_checkpoint(path)
         model_cls = model_class(payload["class"])
         if cls is not WorldModel and not issubclass(model_cls, cls):
             raise TypeError(
                 f"{str(path)!r} holds a {payload['class']} model, not a {cls.__name__}: "
                 "load it with WorldModel.load"
             )
-        model = model_cls(**json.loads(payload["config"]))
-        model.load_state_dict(payload["state_dict"])
+        try:
+            config = json.loads(payload["config"])
+            trained_on = json.loads(payload.get("trained_on", "null"))
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{str(path)!r} has a damaged config ({e}): save it again") from None
+        if not isinstance(config, dict):
+            raise ValueError(f"{str(path)!r} has config={config!r}, not a dict: save it again")
+        try:
+            model = model_cls(**config)
+        except (TypeError, ValueError) as e:
+            raise ValueError(
+                f"{str(path)!r} holds a {payload['class']} config this ccmbrl cannot build ({e}): "
+                "save it again with this version"
+            ) from None
+        try:
+            model.load_state_dict(payload["state_dict"])
+        except (RuntimeError, TypeError, AttributeError) as e:
+            first = str(e).strip().splitlines()[0][:300] if str(e).strip() else type(e).__name__
+            raise ValueError(
+                f"{str(path)!r} has weights that do not fit a {payload['class']}{config} "
+                f"({first}): the file is damaged or from another version; save it again"
+            ) from None
+        if trained_on is not None:
+            model.trained_on = trained_on
         return model.to(device).eval()

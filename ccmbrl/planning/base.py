@@ -1,0 +1,339 @@
+"""The planner interface: receding-horizon optimisation of model-space action sequences.
+
+Every planner optimises ``horizon`` model-space actions (Box scaled to [-1, 1], Discrete one-hot)
+through ``model.transition`` against an objective and returns the first action of its solution as
+env actions. Candidates are batched tensors: the only Python loops are over the horizon and the
+optimiser's iterations. Planners see the dynamics only through :class:`LatentDynamics`.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from collections.abc import Callable
+from functools import lru_cache
+from typing import Any, Protocol, TypeVar, runtime_checkable
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+from ccmbrl.models.base import from_model_action, space_action_dim
+
+CostFn = Callable[..., torch.Tensor]
+
+
+@runtime_checkable
+class LatentDynamics(Protocol):
+    """All a planner needs of a model: sizes, ``transition`` and (iLQR) ``linearize``."""
+
+    action_dim: int
+    latent_dim: int
+
+    def transition(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor: ...
+
+    def linearize(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]: ...
+
+
+def _device(model: Any) -> torch.device:
+    device = getattr(model, "device", None)
+    return device if isinstance(device, torch.device) else torch.device("cpu")
+
+
+@lru_cache(maxsize=64)
+def _noise_basis(beta: float, horizon: int) -> torch.Tensor:
+    """``(horizon, 2K)`` map from unit Gaussians to unit-variance 1/f^β noise (see below)."""
+    freqs = torch.fft.rfftfreq(horizon, dtype=torch.float64)
+    freqs[0] = freqs[1] if horizon > 1 else 1.0  # the DC term gets the lowest frequency's power
+    scale = freqs ** (-beta / 2.0)
+    k = freqs.shape[0]
+    # One column per real and per imaginary Fourier coefficient: x = irfft(scale · (u + i v)).
+    eye = torch.eye(k, dtype=torch.float64)
+    basis = torch.cat(
+        [
+            torch.fft.irfft(scale * eye, n=horizon),
+            torch.fft.irfft(1j * scale * eye, n=horizon),
+        ]
+    ).T
+    std = basis.pow(2).sum(1).mean().sqrt()
+    return (basis / std).to(torch.float32)
+
+
+def colored_noise(
+    beta: float, batch: tuple[int, ...], horizon: int, g: torch.Generator, device: Any = None
+) -> torch.Tensor:
+    """Gaussian noise ``(*batch, horizon)`` with power spectrum ∝ 1/f^β along the last axis.
+
+    β = 0 is white noise; β ≈ 2 gives smooth, low-frequency sequences (iCEM, Pinneri et al.
+    2020), which a planner needs to find coherent pushes over long horizons. Unit variance.
+
+    :param beta: spectral exponent β ≥ 0
+    :param batch: leading shape
+    :param horizon: sequence length
+    :param g: generator
+    :param device: device of the result
+    :return: the noise
+    """
+    if beta == 0.0 or horizon < 2:
+        return torch.randn(*batch, horizon, generator=g, device=device)
+    basis = _noise_basis(float(beta), int(horizon)).to(device)
+    u = torch.randn(*batch, basis.shape[1], generator=g, device=device)
+    return u @ basis.T
+
+
+def _space_kind(space: gym.Space) -> str:
+    if isinstance(space, gym.spaces.Discrete):
+        return "discrete"
+    if isinstance(space, gym.spaces.Box):
+        if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
+            raise ValueError(
+                f"action space {space!r} is unbounded: planners sample inside the Box, so give "
+                "it finite low and high (e.g. wrap the env in gymnasium.wrappers.ClipAction)"
+            )
+        return "box"
+    raise TypeError(
+        f"action space {space!r} is not supported by the planners: use a gymnasium.spaces.Box "
+        "or Discrete action space"
+    )
+
+
+def _check_int(value: Any, name: str, low: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name}={value!r} must be an integer >= {low}")
+    return int(value)
+
+
+def _check_float(value: Any, name: str, low: float, high: float = math.inf) -> float:
+    if not isinstance(value, (int, float, np.floating)) or not (low <= float(value) <= high):
+        raise ValueError(f"{name}={value!r} must be a number in [{low}, {high}]")
+    return float(value)
+
+
+class Planner(abc.ABC):
+    """Base class: receding-horizon optimisation of model-space action sequences.
+
+    :meth:`plan` returns env actions for a batch of latents. The optimised sequence of each row is
+    kept (:attr:`solution`) and, with ``warm_start``, shifted by one step (the last step repeated)
+    to start the next call. :meth:`reset` forgets it at episode start.
+
+    :param horizon: number of planned steps
+    :param seed: seed of the planner's ``torch.Generator``; same seed and inputs → same actions.
+        A full :meth:`reset` re-seeds it, so the first action of an episode is a pure function of
+        (model, latent, seed). ``None`` draws a random seed.
+    :param warm_start: start each call from the previous solution shifted by one step
+    """
+
+    def __init__(self, *, horizon: int = 10, seed: int | None = None, warm_start: bool = True):
+        self.horizon = _check_int(horizon, "horizon")
+        if seed is not None:
+            seed = _check_int(seed, "seed", low=0)
+        self.seed = seed
+        self.warm_start = bool(warm_start)
+        self._generator: torch.Generator | None = None
+        self._solution: torch.Tensor | None = None
+        self._kind: str | None = None
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in vars(self).items() if not k.startswith("_"))
+        return f"{type(self).__name__}({args})"
+
+    @property
+    def solution(self) -> torch.Tensor | None:
+        """The last optimised sequence ``(B, horizon, m)`` in model space (Discrete: probabilities),
+        or ``None`` after :meth:`reset`."""
+        return self._solution
+
+    def reset(self, mask: Any = None) -> None:
+        """Forget the warm start at episode start.
+
+        :param mask: boolean ``(B,)``: forget only these rows (the others keep theirs). ``None``, or
+            a mask with every row set, forgets everything and re-seeds the generator.
+        """
+        if mask is not None:
+            m = np.asarray(mask, dtype=bool).reshape(-1)
+            if self._solution is not None and not m.all():
+                if m.shape[0] != self._solution.shape[0]:
+                    raise ValueError(
+                        f"reset mask has {m.shape[0]} rows but the planner holds "
+                        f"{self._solution.shape[0]}: pass one flag per env"
+                    )
+                self._forget()
+                rows = torch.as_tensor(m, device=self._solution.device)
+                n = int(rows.sum())
+                self._solution[rows] = self._default(n, self._solution.shape[-1], self._kind)
+                return
+        self._solution = None
+        self._generator = None
+        self._forget()
+
+    def _forget(self) -> None:
+        """Drop any per-episode state other than the solution (subclasses with memory)."""
+        return None
+
+    def _gen(self, device: torch.device) -> torch.Generator:
+        if self._generator is None or self._generator.device != device:
+            self._generator = torch.Generator(device=device)
+            if self.seed is None:
+                self._generator.seed()
+            else:
+                self._generator.manual_seed(self.seed)
+        return self._generator
+
+    def _default(self, rows: int, m: int, kind: str | None, device: Any = None) -> torch.Tensor:
+        """The cold-start sequence: zeros (Box) or uniform probabilities (Discrete)."""
+        if device is None and self._solution is not None:
+            device = self._solution.device
+        fill = 1.0 / m if kind == "discrete" else 0.0
+        return torch.full((rows, self.horizon, m), fill, device=device)
+
+    def _initial(self, rows: int, m: int, kind: str, device: torch.device) -> torch.Tensor:
+        sol = self._solution
+        if (
+            self.warm_start
+            and sol is not None
+            and self._kind == kind
+            and sol.shape == (rows, self.horizon, m)
+            and sol.device == device
+        ):
+            return torch.cat([sol[:, 1:], sol[:, -1:]], dim=1)
+        return self._default(rows, m, kind, device)
+
+    def plan(
+        self, model: LatentDynamics, z: Any, cost: CostFn, action_space: gym.Space
+    ) -> np.ndarray:
+        """Plan from latents ``z`` and return the first action of each row's best sequence.
+
+        :param model: the dynamics (:class:`LatentDynamics`: ``transition``; ILQR also uses
+            ``linearize``), e.g. any world model
+        :param z: latents ``(B, n)`` (numpy or torch)
+        :param cost: callable ``cost(z_seq (B, S, H, n), a_seq (B, S, H, m)) -> (B, S)``, e.g.
+            :class:`QuadraticCost`
+        :param action_space: the env's action space (Box or Discrete)
+        :return: env actions ``(B, *action_space.shape)`` (Discrete: int64 ``(B,)``)
+        """
+        kind = _space_kind(action_space)
+        m = space_action_dim(action_space)
+        if model.action_dim != m:
+            raise ValueError(
+                f"action space {action_space!r} has model-side size {m} but the model was built "
+                f"with action_dim={model.action_dim}: plan with the env the model was built for"
+            )
+        device = _device(model)
+        z = torch.as_tensor(z).to(device=device, dtype=torch.float32)
+        if z.dim() != 2 or z.shape[1] != model.latent_dim:
+            raise ValueError(
+                f"latents of shape {tuple(z.shape)} must be (B, {model.latent_dim}): add a batch "
+                "dimension, e.g. z[None]"
+            )
+        if not torch.isfinite(z).all():
+            raise ValueError("latents contain NaN or inf: check the observation and the encoder")
+        with torch.no_grad():
+            init = self._initial(z.shape[0], m, kind, device)
+            seq = self._optimise(model, z, cost, init, kind)
+        self._solution, self._kind = seq, kind
+        return from_model_action(action_space, seq[:, 0])
+
+    @abc.abstractmethod
+    def _optimise(
+        self, model: LatentDynamics, z: torch.Tensor, cost: CostFn, init: torch.Tensor, kind: str
+    ) -> torch.Tensor:
+        """The optimised sequence ``(B, H, m)`` starting from ``init`` (each planner its own)."""
+
+    # shared by the samplers
+    @staticmethod
+    def _evaluate(model: LatentDynamics, z: torch.Tensor, a: torch.Tensor, cost: CostFn):
+        """Costs ``(B, S)`` of candidate sequences ``a`` ``(B, S, H, m)`` rolled out from ``z``."""
+        B, S, H, m = a.shape
+        zt = z.unsqueeze(1).expand(B, S, z.shape[1]).reshape(B * S, -1)
+        steps = a.permute(2, 0, 1, 3).reshape(H, B * S, m)  # time-major, contiguous per step
+        out = []
+        for k in range(H):
+            zt = model.transition(zt, steps[k])
+            out.append(zt)
+        z_seq = torch.stack(out, 0).view(H, B, S, -1).permute(1, 2, 0, 3)
+        c = cost(z_seq, a, start=z) if getattr(cost, "needs_start", False) else cost(z_seq, a)
+        if tuple(c.shape) != (B, S):
+            raise ValueError(
+                f"cost returned shape {tuple(c.shape)}, expected (B, S) = {(B, S)}: sum over "
+                "the horizon and the latent dimensions"
+            )
+        return c
+
+    @classmethod
+    def _around(
+        cls, center, spread, kind: str, samples: int, g: torch.Generator, noise_beta: float = 0.0
+    ) -> torch.Tensor:
+        """``samples`` candidates ``(B, S, H, m)``; candidate 0 is ``center`` (its mode) itself.
+
+        Box: ``center + spread · ε`` clipped to [-1, 1] (``spread``: per-step std), ``ε`` unit
+        Gaussian noise, white or coloured along time (:func:`colored_noise`, exponent
+        ``noise_beta``). Discrete: one-hot draws from the per-step probabilities ``spread``.
+        """
+        if kind == "box":
+            B, H, m = center.shape
+            eps = colored_noise(noise_beta, (B, samples, m), H, g, center.device)
+            eps = eps.transpose(-1, -2)  # (B, S, H, m)
+            a = (center.unsqueeze(1) + spread.unsqueeze(1) * eps).clamp_(-1.0, 1.0)
+            a[:, 0] = center
+            return a
+        idx = cls._categorical(spread, samples, g)
+        idx[:, 0] = center.argmax(-1)
+        return nn.functional.one_hot(idx, center.shape[-1]).to(torch.float32)
+
+    @staticmethod
+    def _categorical(probs: torch.Tensor, samples: int, g: torch.Generator) -> torch.Tensor:
+        """``samples`` index sequences ``(B, S, H)`` from per-step probabilities ``(B, H, K)``."""
+        B, H, K = probs.shape
+        idx = torch.multinomial(probs.reshape(B * H, K), samples, replacement=True, generator=g)
+        return idx.view(B, H, samples).permute(0, 2, 1)
+
+
+#: Planner classes by :func:`make_planner` name (filled by :func:`register_planner`).
+PLANNERS: dict[str, type[Planner]] = {}
+
+_P = TypeVar("_P", bound=type)
+
+
+def register_planner(name: str) -> Callable[[_P], _P]:
+    """Class decorator: make a :class:`Planner` subclass buildable as ``make_planner(name)``.
+
+    :param name: lower-case registry name
+    :return: the decorator (returns the class unchanged)
+    """
+
+    def decorate(cls: _P) -> _P:
+        if not (isinstance(cls, type) and issubclass(cls, Planner)):
+            raise TypeError(f"{cls!r} is not a Planner subclass: only planners can be registered")
+        key = name.lower()
+        if key in PLANNERS and PLANNERS[key] is not cls:
+            raise ValueError(f"a different planner is registered as {key!r}: pick another name")
+        PLANNERS[key] = cls
+        return cls
+
+    return decorate
+
+
+def make_planner(name: str | Planner, **kwargs: Any) -> Planner:
+    """Build a planner by name.
+
+    :param name: a key of :data:`PLANNERS` (``"random"``, ``"cem"``, ``"icem"``, ``"mppi"``,
+        ``"ilqr"``, case-insensitive), or a
+        :class:`Planner` instance, returned as is (then no keyword arguments are allowed)
+    :param kwargs: the planner's constructor arguments (``horizon``, ``seed``, ...)
+    :return: the planner
+    """
+    if isinstance(name, Planner):
+        if kwargs:
+            raise TypeError(
+                f"make_planner got a {type(name).__name__} instance and keyword arguments "
+                f"{sorted(kwargs)}: configure the instance itself, or pass a planner name"
+            )
+        return name
+    key = name.lower() if isinstance(name, str) else name
+    if key not in PLANNERS:
+        raise ValueError(f"unknown planner {name!r}: choose one of {sorted(PLANNERS)}")
+    try:
+        return PLANNERS[key](**kwargs)
+    except TypeError as err:
+        raise TypeError(f"make_planner({name!r}, ...): {err}") from err

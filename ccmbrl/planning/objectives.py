@@ -1,0 +1,195 @@
+"""Planning objectives: what a planner minimises over a sequence of latents and actions.
+
+Two objectives share one interface, ``objective(z_seq, a_seq) -> (B, S)`` costs:
+
+- :class:`QuadraticCost` — the paper's latent quadratic ``Σ (z − z_g)ᵀQ(z − z_g) + aᵀRa``;
+- :class:`RewardObjective` — minus the return predicted by the model's reward head (as PETS,
+  PlaNet and TD-MPC plan). It needs the start latent as well (``needs_start = True``): the
+  planner then calls ``objective(z_seq, a_seq, start=z_0)``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = ["Objective", "QuadraticCost", "RewardObjective"]
+
+
+@runtime_checkable
+class Objective(Protocol):
+    """What planners minimise: costs ``(B, S)`` of latents ``(B, S, H, n)`` and actions
+    ``(B, S, H, m)`` (``z_seq`` holds ``z_1 … z_H``, the latents after each action).
+
+    An objective with ``needs_start = True`` is also given ``start`` ``(B, n)``, the latent the
+    sequences start from.
+    """
+
+    def __call__(self, z_seq: torch.Tensor, a_seq: torch.Tensor) -> torch.Tensor: ...
+
+
+def _tensor(value: Any) -> torch.Tensor:
+    """float32 tensor of numbers, arrays or tensors (kept on their device, detached)."""
+    if torch.is_tensor(value):
+        return value.detach().to(torch.float32)
+    return torch.as_tensor(np.asarray(value, dtype=np.float32))
+
+
+def _weight(value: Any, name: str) -> torch.Tensor:
+    w = _tensor(value)
+    if w.dim() > 2 or not torch.isfinite(w).all():
+        raise ValueError(
+            f"{name}={value!r} must be a finite scalar, vector (diagonal) or square matrix"
+        )
+    if w.dim() == 2 and w.shape[0] != w.shape[1]:
+        raise ValueError(f"{name} has shape {tuple(w.shape)}: a weight matrix must be square")
+    if w.dim() < 2 and (w < 0).any():
+        raise ValueError(f"{name}={value!r} must be non-negative")
+    return w
+
+
+def _quad(x: torch.Tensor, w: torch.Tensor, name: str) -> torch.Tensor:
+    """``xᵀ W x`` over the last dim for a scalar, diagonal (vector) or full matrix ``W``."""
+    if w.dim() == 0:
+        return (x * x).sum(-1) * w
+    if w.shape[0] != x.shape[-1]:
+        raise ValueError(
+            f"{name} has size {w.shape[0]} but the vectors it weighs have size {x.shape[-1]}"
+        )
+    if w.dim() == 1:
+        return (x * x * w).sum(-1)
+    return ((x @ w) * x).sum(-1)
+
+
+def _as_matrix(w: torch.Tensor, size: int) -> torch.Tensor:
+    if w.dim() == 0:
+        return w * torch.eye(size, dtype=w.dtype, device=w.device)
+    return torch.diag(w) if w.dim() == 1 else w
+
+
+class QuadraticCost(nn.Module):
+    """``Σ_k (z_k − z_g)ᵀ Q (z_k − z_g) + a_kᵀ R a_k`` over a planned sequence, in model space.
+
+    ``z_k`` are the predicted latents after each action (``z_1 … z_H``) and ``a_k`` the
+    model-space actions (``a_0 … a_{H-1}``). A module, so it moves with ``.to(device)`` and is
+    saved in a state dict.
+
+    :param goal_latent: goal ``(n,)``, or one goal per batch row ``(B, n)``
+    :param Q: state weight: scalar, diagonal ``(n,)`` or matrix ``(n, n)``
+    :param R: action weight: scalar, diagonal ``(m,)`` or matrix ``(m, m)``
+    """
+
+    def __init__(self, goal_latent: Any, Q: Any = 1.0, R: Any = 0.01) -> None:
+        super().__init__()
+        goal = _tensor(goal_latent)
+        if goal.dim() not in (1, 2) or not torch.isfinite(goal).all():
+            raise ValueError(
+                f"goal_latent of shape {tuple(goal.shape)} must be a finite (n,) or (B, n) "
+                "latent, e.g. model.encode(goal_obs).mean"
+            )
+        self.register_buffer("goal", goal)
+        self.register_buffer("Q", _weight(Q, "Q"))
+        self.register_buffer("R", _weight(R, "R"))
+
+    def _goal(self, z: torch.Tensor) -> torch.Tensor:
+        g = self.goal.to(device=z.device, dtype=z.dtype)
+        if g.shape[-1] != z.shape[-1]:
+            raise ValueError(
+                f"goal_latent has size {g.shape[-1]} but latents have size {z.shape[-1]}: "
+                "encode the goal with the same model"
+            )
+        if g.dim() == 2:
+            if g.shape[0] != z.shape[0]:
+                raise ValueError(
+                    f"goal_latent has {g.shape[0]} rows but the batch has {z.shape[0]}: pass one "
+                    "goal (n,) or one per row"
+                )
+            g = g.view(g.shape[0], *([1] * (z.dim() - 2)), g.shape[1])
+        return g
+
+    def forward(self, z_seq: torch.Tensor, a_seq: torch.Tensor) -> torch.Tensor:
+        """Total cost of each sequence.
+
+        :param z_seq: predicted latents ``(B, S, H, n)``
+        :param a_seq: model-space actions ``(B, S, H, m)``
+        :return: costs ``(B, S)``
+        """
+        dz = z_seq - self._goal(z_seq)
+        q = self.Q.to(z_seq.device, z_seq.dtype)
+        r = self.R.to(a_seq.device, a_seq.dtype)
+        return (_quad(dz, q, "Q") + _quad(a_seq, r, "R")).sum(-1)
+
+    def quadratize(
+        self, z_seq: torch.Tensor, a_seq: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Exact per-step derivatives for iLQR: ``(l_z, l_zz, l_a, l_aa)``.
+
+        :param z_seq: latents ``(B, H, n)``
+        :param a_seq: actions ``(B, H, m)``
+        :return: gradients ``(B, H, n)``, ``(B, H, m)`` and Hessians ``(n, n)``, ``(m, m)``
+            broadcastable to ``(B, H, ·, ·)``
+        """
+        n, m = z_seq.shape[-1], a_seq.shape[-1]
+        Q = _as_matrix(self.Q.to(z_seq.device, z_seq.dtype), n)
+        R = _as_matrix(self.R.to(a_seq.device, a_seq.dtype), m)
+        if Q.shape[0] != n or R.shape[0] != m:
+            raise ValueError(f"Q {tuple(Q.shape)} / R {tuple(R.shape)} do not fit n={n}, m={m}")
+        Qs, Rs = Q + Q.T, R + R.T
+        lz = (z_seq - self._goal(z_seq)) @ Qs.T
+        return lz, Qs, a_seq @ Rs.T, Rs
+
+
+class RewardObjective:
+    """Minus the predicted (discounted) return: ``−Σ_k γ^k c_{<k} r̂(z_k, a_k, z_{k+1})``.
+
+    ``r̂`` is the model's reward head (:meth:`ccmbrl.models.WorldModel.reward`) and ``c_{<k}`` the
+    product of its predicted continuation probabilities before step ``k``
+    (:meth:`ccmbrl.models.WorldModel.continuation`, 1 for models without termination). This is
+    the env's own objective, so no goal latent and no latent weighting is needed.
+
+    :param model: a world model with a reward head (``model.has_reward``)
+    :param discount: per-step discount γ in (0, 1]
+    """
+
+    needs_start = True
+
+    def __init__(self, model: Any, discount: float = 1.0) -> None:
+        if not getattr(model, "has_reward", False):
+            raise TypeError(
+                f"{type(model).__name__} has no reward head: plan with "
+                "QuadraticCost(goal_latent) instead, or use a model with reward=True"
+            )
+        if not (isinstance(discount, (int, float)) and 0.0 < float(discount) <= 1.0):
+            raise ValueError(f"discount={discount!r} must be a number in (0, 1]")
+        self.model = model
+        self.discount = float(discount)
+
+    def __repr__(self) -> str:
+        return f"RewardObjective({type(self.model).__name__}, discount={self.discount})"
+
+    def __call__(
+        self, z_seq: torch.Tensor, a_seq: torch.Tensor, start: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Costs ``(B, S)``.
+
+        :param z_seq: latents after each action ``(B, S, H, n)``
+        :param a_seq: model-space actions ``(B, S, H, m)``
+        :param start: the start latents ``(B, n)``
+        :return: minus the predicted return of each sequence
+        """
+        if start is None:
+            raise ValueError("RewardObjective needs the start latent: call it with start=z_0")
+        B, S, H, n = z_seq.shape
+        z0 = start.to(z_seq.dtype)[:, None, None, :].expand(B, S, 1, n)
+        z_prev = torch.cat([z0, z_seq[:, :, :-1]], 2)
+        r = self.model.reward(z_prev, a_seq, z_seq)
+        cont = self.model.continuation(z_prev, a_seq, z_seq)
+        if cont is not None:  # reward of step k counts only if no earlier step terminated
+            alive = torch.cumprod(cont, -1)
+            r = r * torch.cat([torch.ones_like(alive[..., :1]), alive[..., :-1]], -1)
+        if self.discount < 1.0:
+            r = r * self.discount ** torch.arange(H, device=r.device, dtype=r.dtype)
+        return -r.sum(-1)

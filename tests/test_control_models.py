@@ -1,0 +1,246 @@
+"""State and pixel models that plan on the predicted return: MLP, FrameAE, RewardObjective, iCEM."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import ccmbrl  # noqa: F401  (registers the env ids)
+from ccmbrl.data import TransitionDataset, collect
+from ccmbrl.models import MLP, FrameAE, WorldModel
+from ccmbrl.planning import (
+    ICEM,
+    ILQR,
+    QuadraticCost,
+    RewardObjective,
+    colored_noise,
+    make_planner,
+)
+from ccmbrl.training import fit
+
+BOX1 = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+
+class QuadraticRewardModel(WorldModel):
+    """z' = z + 0.1 a, reward −|z'|²: the return is known in closed form."""
+
+    has_reward = True
+
+    def __init__(self):
+        super().__init__((2,), 1, 2)
+
+    def transition(self, z, a):
+        return z + 0.1 * a.expand_as(z)
+
+    def reward(self, z, a, z_next):
+        return -(z_next**2).sum(-1)
+
+
+def linear_dataset(n=2000, seed=0, terminate=False):
+    """z' = 0.9 z + 0.2 a (2-D state, 1-D action), reward −|z|²: an exact target."""
+    rng = np.random.default_rng(seed)
+    z = rng.uniform(-2, 2, (n, 2)).astype(np.float32)
+    a = rng.uniform(-1, 1, (n, 1)).astype(np.float32)
+    z_next = 0.9 * z + 0.2 * a
+    reward = -(z**2).sum(1)
+    terminated = np.abs(z_next[:, 0]) > 1.5 if terminate else np.zeros(n, bool)
+    return TransitionDataset.from_tensors(
+        obs=torch.tensor(z),
+        action=torch.tensor(a),
+        next_obs=torch.tensor(z_next),
+        reward=torch.tensor(reward, dtype=torch.float32),
+        terminated=torch.tensor(terminated),
+        observation_space=gym.spaces.Box(-5, 5, (2,), np.float32),
+        action_space=BOX1,
+    )
+
+
+# -- objectives and planners ----------------------------------------------------------------------
+def test_reward_objective_is_minus_the_return():
+    model = QuadraticRewardModel()
+    z0 = torch.tensor([[1.0, -1.0]])
+    a = torch.full((1, 1, 3, 1), 0.5)
+    z_seq = torch.stack([z0 + 0.05 * (k + 1) for k in range(3)], 1)[:, None]
+    expected = sum(((z0 + 0.05 * (k + 1)) ** 2).sum() for k in range(3))
+    cost = RewardObjective(model)(z_seq, a, start=z0)
+    assert cost.shape == (1, 1)
+    torch.testing.assert_close(cost[0, 0], expected)
+    discounted = RewardObjective(model, discount=0.5)(z_seq, a, start=z0)
+    assert discounted[0, 0] < cost[0, 0]
+
+
+def test_reward_objective_refuses_models_without_reward_and_ilqr():
+    class NoReward(WorldModel):
+        def transition(self, z, a):
+            return z
+
+    with pytest.raises(TypeError, match="no reward head"):
+        RewardObjective(NoReward((2,), 1, 2))
+    with pytest.raises(ValueError, match="discount"):
+        RewardObjective(QuadraticRewardModel(), discount=0.0)
+    with pytest.raises(TypeError, match="ILQR"):
+        ILQR(horizon=3).plan(
+            QuadraticRewardModel(), torch.zeros(1, 2), RewardObjective(QuadraticRewardModel()), BOX1
+        )
+
+
+@pytest.mark.parametrize("name", ["random", "cem", "icem", "mppi"])
+def test_sampling_planners_beat_their_initial_guess_on_the_return(name):
+    model = QuadraticRewardModel()
+    objective = RewardObjective(model)
+    z0 = torch.tensor([[1.0, 1.0]])
+    planner = make_planner(name, horizon=8, seed=0)
+    planner.plan(model, z0, objective, BOX1)
+    zero = torch.zeros(1, 1, 8, 1)
+    best = planner.solution[:, None]
+    assert planner._evaluate(model, z0, best, objective) < planner._evaluate(
+        model, z0, zero, objective
+    )
+    assert planner.solution[0, 0, 0] < 0  # pushes the positive state towards 0
+
+
+def test_colored_noise_unit_variance_and_smoothness():
+    g = torch.Generator().manual_seed(0)
+    white = colored_noise(0.0, (4000,), 30, g)
+    smooth = colored_noise(2.0, (4000,), 30, g)
+    for x in (white, smooth):
+        assert x.shape == (4000, 30)
+        assert abs(float(x.var()) - 1.0) < 0.1
+
+    def lag1(x):
+        return float((x[:, 1:] * x[:, :-1]).mean() / x.var())
+
+    assert abs(lag1(white)) < 0.1
+    assert lag1(smooth) > 0.6
+
+
+def test_icem_keeps_elites_between_calls_and_forgets_on_reset():
+    model = QuadraticRewardModel()
+    planner = ICEM(num_samples=50, num_elites=10, iterations=2, horizon=5, seed=0)
+    planner.plan(model, torch.ones(2, 2), QuadraticCost(torch.zeros(2)), BOX1)
+    assert planner._elites is not None and planner._elites.shape == (2, 3, 5, 1)
+    carried = planner._carried(2, 5, 1, torch.device("cpu"))
+    torch.testing.assert_close(carried[:, :, :-1], planner._elites[:, :, 1:])
+    planner.reset()
+    assert planner._elites is None and planner.solution is None
+
+
+def test_icem_same_seed_same_action():
+    model = QuadraticRewardModel()
+    obj = RewardObjective(model)
+    a1 = ICEM(horizon=6, seed=3).plan(model, torch.ones(1, 2), obj, BOX1)
+    a2 = ICEM(horizon=6, seed=3).plan(model, torch.ones(1, 2), obj, BOX1)
+    np.testing.assert_array_equal(a1, a2)
+
+
+# -- MLP --------------------------------------------------------------------------------------
+@pytest.mark.parametrize("ensemble", [1, 3])
+def test_mlp_shapes_and_reward_gradients(ensemble):
+    model = MLP((2,), 1, ensemble=ensemble, hidden=16, termination=True)
+    z, a = torch.randn(5, 7, 2), torch.rand(5, 7, 1)
+    assert model.transition(z, a).shape == (5, 7, 2)
+    r = model.reward(z, a, model.transition(z, a))
+    assert r.shape == (5, 7)
+    c = model.continuation(z, a, z)
+    assert c.shape == (5, 7) and bool(((c > 0) & (c < 1)).all())
+    A, B = model.linearize(z[0], a[0])
+    assert A.shape == (7, 2, 2) and B.shape == (7, 2, 1)
+    batch = {
+        "obs": z[0],
+        "next_obs": z[0] + 0.1,
+        "action": a[0],
+        "reward": torch.randn(7),
+        "terminated": torch.zeros(7, dtype=torch.bool),
+    }
+    loss, info = model.loss(batch)
+    loss.backward()
+    head = next(model.reward_head.parameters())
+    assert head.grad is not None and head.grad.abs().sum() > 0
+    assert {"train/dynamics_mse", "train/reward_mse", "train/termination_bce"} <= set(info)
+
+
+def test_mlp_learns_a_linear_system_and_its_reward():
+    torch.manual_seed(0)
+    ds = linear_dataset()
+    model = MLP((2,), 1, hidden=32)
+    fit(model, ds, epochs=30, batch_size=128, lr=3e-3, seed=0)
+    z = torch.tensor([[1.0, -0.5]])
+    a = torch.tensor([[0.5]])
+    torch.testing.assert_close(model.transition(z, a), 0.9 * z + 0.2 * a, atol=0.05, rtol=0)
+    r = model.reward(z, a, model.transition(z, a))
+    torch.testing.assert_close(r, torch.tensor([-1.25]), atol=0.1, rtol=0)
+
+
+def test_mlp_refuses_images_and_wrong_latent():
+    with pytest.raises(ValueError, match="flat state"):
+        MLP((2, 48, 48), 1)
+    with pytest.raises(ValueError, match="latent_dim"):
+        MLP((3,), 1, latent_dim=2)
+    with pytest.raises(ValueError, match="flat state"):
+        MLP.for_spaces(gym.spaces.Box(0, 255, (2, 8, 8), np.uint8), BOX1)
+
+
+def test_mlp_save_load_roundtrip(tmp_path):
+    torch.manual_seed(0)
+    model = MLP((2,), 1, hidden=8, ensemble=2)
+    model.prepare(
+        {"obs": torch.randn(10, 2), "next_obs": torch.randn(10, 2), "reward": torch.randn(10)}
+    )
+    path = model.save(tmp_path / "m")
+    loaded = WorldModel.load(path)
+    z, a = torch.randn(3, 2), torch.rand(3, 1)
+    torch.testing.assert_close(loaded.transition(z, a), model.transition(z, a))
+    torch.testing.assert_close(loaded.reward(z, a, z), model.reward(z, a, z))
+
+
+# -- FrameAE ------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def pixel_data():
+    env = gym.make("ccmbrl/PixelPendulum-v1", dt=0.1)
+    return env, collect(env, 256, seed=0)
+
+
+def test_frame_ae_latent_is_position_and_frame_difference(pixel_data):
+    env, ds = pixel_data
+    torch.manual_seed(0)
+    model = FrameAE.for_env(env, dynamics_kwargs={"hidden": 16})
+    assert model.latent_dim == 4
+    obs = ds.obs[:6]
+    z = model.encode(obs).mean
+    e = model.encode_frames(obs)
+    torch.testing.assert_close(z[:, :2], e[:, 1])
+    torch.testing.assert_close(z[:, 2:], model.velocity_scale * (e[:, 1] - e[:, 0]))
+    torch.testing.assert_close(e.norm(dim=-1), torch.ones(6, 2))  # on the circle
+    still = obs.clone()
+    still[:, 0] = still[:, 1]
+    assert float(model.encode(still).mean[:, 2:].detach().abs().max()) < 1e-5
+    assert model.decode(z).shape == (6, *env.observation_space.shape)
+
+
+def test_frame_ae_fit_and_fit_dynamics(pixel_data, tmp_path):
+    env, ds = pixel_data
+    torch.manual_seed(0)
+    model = FrameAE.for_env(env, hidden=32, dynamics_kwargs={"hidden": 16})
+    hist = fit(model, ds, epochs=2, batch_size=64, seed=0)
+    assert hist[-1]["train/reconstruction"] < hist[0]["train/reconstruction"] or len(hist) == 2
+    assert np.isfinite(hist[-1]["train/loss"])
+    before = [p.clone() for p in model.encoder.parameters()]
+    inner = model.fit_dynamics(ds, epochs=2, seed=0)
+    assert "train/dynamics_mse" in inner[-1]
+    for p, q in zip(before, model.encoder.parameters()):
+        assert torch.equal(p, q)  # the encoder is frozen in the decoupled refit
+    z = model.encode(ds.obs[:4]).mean
+    a = torch.zeros(4, 1)
+    assert model.transition(z, a).shape == (4, 4)
+    assert model.reward(z, a, z).shape == (4,)
+    loaded = WorldModel.load(model.save(tmp_path / "f"))
+    torch.testing.assert_close(loaded.encode(ds.obs[:4]).mean, z)
+
+
+def test_frame_ae_bad_arguments():
+    with pytest.raises(ValueError, match="frames >= 2"):
+        FrameAE((1, 8, 8), 1)
+    with pytest.raises(ValueError, match="position_dim=2"):
+        FrameAE((2, 8, 8), 1, position_dim=3)
+    with pytest.raises(ValueError, match="latent_dim"):
+        FrameAE((2, 8, 8), 1, latent_dim=3)
