@@ -355,8 +355,9 @@ def load_agent_safely(
             plain["_last_obs"] = None
         plain["n_envs"] = env.num_envs
     agent = cls(policy=MPCPolicy, env=env, device=device, _init_setup_model=False)
-    known = set(agent.__dict__)
-    # only attributes a fresh agent has: a crafted file cannot add others
+    # only attributes a fresh agent has (and the spaces an env would have set): a crafted file
+    # cannot add others
+    known = set(agent.__dict__) | {"observation_space", "action_space", "n_envs"}
     agent.__dict__.update({k: v for k, v in plain.items() if k in known})
     agent.__dict__.update(kwargs)
     agent._setup_model()

@@ -41,7 +41,7 @@ from ccmbrl.tasks import TASKS
 SelfMPCAgent = TypeVar("SelfMPCAgent", bound="MPCAgent")
 
 #: The pixel world model ``MPCAgent(policy="auto")`` builds for image observations.
-DEFAULT_PIXEL_MODEL = "E2C"
+DEFAULT_PIXEL_MODEL = "FrameAE"
 
 
 def _resolve_policy(policy: Any) -> tuple[type[BasePolicy], type[WorldModel] | None, Any]:

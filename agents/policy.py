@@ -191,8 +191,16 @@ class MPCPolicy(BasePolicy):
         """
         if isinstance(observation, (dict, tuple)):
             return  # SB3's BasePolicy.predict explains the Gym/VecEnv tuple mix-up
-        arr = observation.detach().cpu().numpy() if torch.is_tensor(observation) else observation
-        arr = np.asarray(arr)
+        if torch.is_tensor(observation):
+            raise TypeError(
+                "predict takes the env's numpy observation, not a torch tensor (as every SB3 "
+                "policy): pass obs.cpu().numpy()"
+            )
+        arr = np.asarray(observation)
+        if arr.ndim == len(self.observation_space.shape) + 1 and arr.shape[0] == 0:
+            raise ValueError(
+                f"observation batch of shape {arr.shape} is empty: pass at least one observation"
+            )
         space = self.observation_space
         if np.issubdtype(arr.dtype, np.floating) and not np.isfinite(arr).all():
             raise ValueError(

@@ -24,7 +24,6 @@ benchmarks/results/control.json.
 from __future__ import annotations
 
 import argparse
-import itertools
 import statistics
 import time
 
@@ -37,6 +36,7 @@ import ccmbrl
 from ccmbrl import evaluation as ev
 from ccmbrl.data import TransitionDataset, collect
 from ccmbrl.models import E2C, MLP, FrameAE
+from ccmbrl.oracle import swingup_limit
 from ccmbrl.planning import RewardObjective, StateOracle, make_planner
 from ccmbrl.recipes import train_model
 from ccmbrl.tasks import get_task
@@ -49,32 +49,6 @@ TARGETS = {  # issues 8 and 9
     "cartpole_state_vs_oracle": 0.95,
     "cartpole_pixel_vs_oracle": 0.90,
 }
-
-
-def swingup_limit(oracle: StateOracle, protocol: ev.Protocol, starts: np.ndarray, steps: int):
-    """Upper bound of time-in-goal per start: bang-bang sequences with up to 3 switches."""
-    T = min(steps, 40)
-    seqs = []
-    for sign in (-1.0, 1.0):
-        for cuts in itertools.combinations(range(1, T), 3):
-            a = np.empty(T)
-            edges = (0, *cuts, T)
-            for j in range(4):
-                a[edges[j] : edges[j + 1]] = sign * (-1) ** j
-            seqs.append(a)
-        seqs.append(np.full(T, sign))
-    u = torch.tensor(np.stack(seqs), dtype=torch.float64)[..., None]  # (S, T, 1) model space
-    limits = []
-    for start in starts:
-        z = oracle.state_to_latent(torch.tensor(start, dtype=torch.float64)).expand(len(u), 3)
-        first = torch.full((len(u),), T + 1)
-        for t in range(T):
-            z = oracle.transition(z, u[:, t])
-            inside = torch.abs(torch.atan2(z[:, 1], z[:, 0])) <= protocol.goal_radius
-            first = torch.where(inside & (first > T), torch.full_like(first, t + 1), first)
-        n_min = int(first.min())
-        limits.append(max(0.0, (steps - n_min + 1) / steps))
-    return limits
 
 
 def state_dataset(pixel_ds: TransitionDataset, env: gym.Env) -> TransitionDataset:
@@ -181,20 +155,21 @@ def main() -> None:
     rows, oracle, protocol = run_task(
         "ccmbrl/PixelPendulum-v1", "pendulum-swingup", 0.1, n_data, steps, n_starts, args
     )
-    limits = swingup_limit(oracle, protocol, protocol.start_states(0, n_starts), steps)
+    limits = swingup_limit(oracle, protocol.start_states(0, n_starts), steps, protocol.goal_radius)
     limit = float(np.mean(limits))
     print(f"\nPendulum swing-up (dt 0.1, {steps} steps, {n_starts} starts); physical limit "
           f"{limit:.3f} (per start {min(limits):.2f}–{max(limits):.2f})")  # fmt: skip
     table = []
     for name, r in rows.items():
         tig = r["time_in_goal"]
-        table.append(dict(model=name, time_in_goal=tig, fraction_of_limit=tig / limit,
+        frac = tig / limit if limit > 0 else float("nan")
+        table.append(dict(model=name, time_in_goal=tig, fraction_of_limit=frac,
                           time_in_goal_std=float(np.std(r["time_in_goal_per_start"])),
                           time_in_goal_median=statistics.median(r["time_in_goal_per_start"]),
                           ret=r["return"], ms_per_step=r["ms_per_step"], train_s=r["train_s"],
                           horizon=r["horizon"]))  # fmt: skip
         print(f"  {name:26s} time in goal {tig:.3f} ± {table[-1]['time_in_goal_std']:.2f} "
-              f"({tig / limit:5.1%} of limit)  return {r['return']:8.1f}  "
+              f"({frac:5.1%} of limit)  return {r['return']:8.1f}  "
               f"{r['ms_per_step']:5.1f} ms/step  [train {r['train_s']:.0f} s]")  # fmt: skip
     out["tasks"]["pendulum-swingup"] = {"limit": limit, "limits": limits, "rows": table}
     oracle_tig = rows["StateOracle"]["time_in_goal"]

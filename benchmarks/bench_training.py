@@ -7,10 +7,11 @@ architecture; the figure is the median over repeats.
 What fit() does differently from the naive step: observations stay uint8 and are converted per
 batch inside the model (the naive step keeps a float32 copy of the dataset, 4× the memory), one
 encoder and one decoder pass over o_t and o_{t+1} together (inside E2C.loss, so both benefit), and
-Adam's foreach update, and channels_last conv stacks (``ccmbrl.models.nets.CHANNELS_LAST``; the
+Adam's foreach update, and channels_last conv stacks (``ccmbrl.models.nets.MEMORY_FORMAT``; the
 naive step gets them too since it uses the same model, so ``fit_contiguous_samples_per_s`` times
-fit with them switched off). torch.compile was tried and not kept: about 7% faster per step here,
-with graph breaks at the ``.item()`` logging calls and ~6 s of compilation per model.
+fit with the model put in the contiguous format by ``nets.set_memory_format``). torch.compile
+was tried and not kept: about 7% faster per step here, with graph breaks at the ``.item()``
+logging calls and ~6 s of compilation per model.
 """
 
 from __future__ import annotations
@@ -52,9 +53,9 @@ def naive_samples_per_s(ds, batch_size: int, steps: int) -> float:
     return steps * batch_size / (time.perf_counter() - t0)
 
 
-def fit_samples_per_s(ds, batch_size: int) -> float:
+def fit_samples_per_s(ds, batch_size: int, memory_format=nets.MEMORY_FORMAT) -> float:
     torch.manual_seed(0)
-    model = E2C.for_env("ccmbrl/PixelPendulum-v1")
+    model = nets.set_memory_format(E2C.for_env("ccmbrl/PixelPendulum-v1"), memory_format)
     t0 = time.perf_counter()
     fit(model, ds, epochs=1, batch_size=batch_size, seed=0, log_images=False)
     return len(ds) / (time.perf_counter() - t0)
@@ -72,9 +73,7 @@ def main() -> None:
     for _ in range(repeats):
         naive.append(naive_samples_per_s(ds, batch_size, n // batch_size))
         fast.append(fit_samples_per_s(ds, batch_size))
-        nets.CHANNELS_LAST = False
-        contiguous.append(fit_samples_per_s(ds, batch_size))
-        nets.CHANNELS_LAST = True
+        contiguous.append(fit_samples_per_s(ds, batch_size, torch.contiguous_format))
     result = {
         "batch_size": batch_size,
         "transitions": n,

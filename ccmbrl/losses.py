@@ -2,7 +2,9 @@
 
 A plugin is any callable ``plugin(model, batch, z) -> (loss, info)``: ``batch`` is the training
 batch (model-space actions), ``z`` the encoder mean of ``batch["obs"]`` (in the graph) and ``info``
-maps log keys to floats. :class:`ControllabilityLoss` is the first one.
+maps log keys to floats. A plugin may also have ``after_step(model)``, which ``fit`` calls after
+each optimiser step (state that follows training, such as auto-β, is updated there).
+:class:`ControllabilityLoss` is the first one.
 """
 
 from __future__ import annotations
@@ -27,7 +29,8 @@ def _real(value: object, name: str) -> float:
 
 
 class LossPlugin(Protocol):
-    """What :func:`~ccmbrl.training.fit` calls after the model's own loss on every batch."""
+    """What :func:`~ccmbrl.training.fit` calls after the model's own loss on every batch (and,
+    optionally, ``after_step(model)`` after each optimiser step)."""
 
     def __call__(
         self, model: WorldModel, batch: Mapping[str, torch.Tensor], z: torch.Tensor
@@ -44,7 +47,9 @@ class ControllabilityLoss:
     one is trained on.
 
     With ``beta="auto"`` β follows dual ascent on the constraint ``mean ln det W ≥ target``:
-    after each step ``β ← clip(β + beta_lr·(target − mean ln det W), 0, beta_max)``.
+    after each optimiser step (:meth:`after_step`, called by ``fit``)
+    ``β ← clip(β + beta_lr·(target − mean ln det W), 0, beta_max)``, with the criterion of the
+    step's batch.
 
     :param beta: weight β ≥ 0, or ``"auto"`` (then ``target`` is required)
     :param criterion: ``"log_det"`` (the paper: ``ln det W``) or ``"log_min_eig"`` (the paper's
@@ -109,6 +114,7 @@ class ControllabilityLoss:
         self.criterion, self.jacobian, self.eps = criterion, jacobian, float(eps)
         self.target = None if target is None else float(target)
         self.beta_lr, self.beta_max = float(beta_lr), float(beta_max)
+        self._last: float | None = None  # the trained criterion of the last batch (auto-β)
 
     def linearize(self, model: WorldModel, z: torch.Tensor, a: torch.Tensor):
         """``(A, B)`` from the configured Jacobian source."""
@@ -147,12 +153,19 @@ class ControllabilityLoss:
                 other = log_det_gramian(A, B, eps=self.eps).mean()
             info["controllability/log_min_eig_W"] = value.item()
             info["controllability/log_det_W"] = other.item()
-        loss = -self.beta * value
-        if self.auto:
-            # dual ascent on mean criterion >= target, applied for the next step
-            step = self.beta_lr * (self.target - value.item())
+        self._last = value.item()
+        return -self.beta * value, info
+
+    def after_step(self, model: WorldModel) -> None:
+        """Auto-β's dual ascent on ``mean criterion ≥ target`` with the last batch's criterion,
+        for the next step (a fixed β does nothing).
+
+        :param model: the model being trained (unused)
+        """
+        if self.auto and self._last is not None:
+            step = self.beta_lr * (self.target - self._last)
             self.beta = min(max(self.beta + step, 0.0), self.beta_max)
-        return loss, info
+            self._last = None
 
     def _logged(self, A: torch.Tensor, B: torch.Tensor) -> dict[str, float]:
         return {
@@ -166,26 +179,3 @@ class ControllabilityLoss:
             f"ControllabilityLoss(beta={beta}, criterion={self.criterion!r}, "
             f"jacobian={self.jacobian!r}, eps={self.eps})"
         )
-
-
-def controllability_metrics(
-    model: WorldModel,
-    z: torch.Tensor,
-    a: torch.Tensor,
-    *,
-    jacobian: str | None = None,
-    eps: float = 1e-6,
-) -> dict[str, float]:
-    """Mean ``ln det W`` and ``ln λ_min W`` of a model at ``(z, a)``, without gradients.
-
-    :param model: a world model
-    :param z: latents ``(B, n)``
-    :param a: model-space actions ``(B, m)``
-    :param jacobian: ``None`` (the model's linearize) or ``"autograd"``
-    :param eps: eigenvalue floor
-    :return: ``{"controllability/log_det_W": …, "controllability/log_min_eig_W": …}``
-    """
-    plugin = ControllabilityLoss(beta=0.0, jacobian=jacobian, eps=eps)
-    with torch.no_grad():
-        A, B = plugin.linearize(model, z, a)
-        return plugin._logged(A, B)

@@ -6,6 +6,7 @@ that planner can do with perfect dynamics, so a learned model can be judged agai
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -294,3 +295,45 @@ def default_horizon(base_id: str, dt: float | None = None) -> int:
     :return: horizon in steps
     """
     return get_task(base_id).default_horizon(dt)
+
+
+def swingup_limit(
+    oracle: StateOracle, starts: np.ndarray, steps: int, goal_radius: float, max_steps: int = 40
+) -> list[float]:
+    """The most time-in-goal any controller can reach from each pendulum start: the physical limit.
+
+    The fewest steps ``n`` into ``|θ| ≤ goal_radius`` under ``|u| ≤ max_torque`` are searched over
+    every bang-bang torque sequence with up to three switches (time-optimal control of the
+    pendulum is bang-bang) on the oracle's own dynamics; then at most ``steps − n + 1`` of the
+    states ``s_1 … s_steps`` lie in the goal. (An estimate from a restricted search: measured here
+    the best planners on the true dynamics stay just below it.)
+
+    :param oracle: a Pendulum :class:`StateOracle` (its ``dt`` and limits are used)
+    :param starts: true start states ``(N, 2)``
+    :param steps: episode length
+    :param goal_radius: goal half-width in radians
+    :param max_steps: longest sequence searched
+    :return: the limit per start, in [0, 1]
+    """
+    if oracle.family != "Pendulum":
+        raise ValueError(f"swingup_limit needs a Pendulum oracle, not {oracle.family}")
+    T = min(int(steps), int(max_steps))
+    seqs = []
+    for sign in (-1.0, 1.0):
+        seqs.append(np.full(T, sign))
+        for cuts in itertools.combinations(range(1, T), 3):
+            a, edges = np.empty(T), (0, *cuts, T)
+            for j in range(4):
+                a[edges[j] : edges[j + 1]] = sign * (-1) ** j
+            seqs.append(a)
+    u = torch.tensor(np.stack(seqs), dtype=torch.float64)[..., None]  # (S, T, 1), model space
+    limits = []
+    for start in np.asarray(starts, dtype=np.float64):
+        z = oracle.state_to_latent(torch.tensor(start)).expand(len(u), 3)
+        first = torch.full((len(u),), T + 1)
+        for t in range(T):
+            z = oracle.transition(z, u[:, t])
+            inside = torch.abs(torch.atan2(z[:, 1], z[:, 0])) <= goal_radius
+            first = torch.where(inside & (first > T), torch.full_like(first, t + 1), first)
+        limits.append(max(0.0, (int(steps) - int(first.min()) + 1) / int(steps)))
+    return limits

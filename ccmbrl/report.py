@@ -219,7 +219,7 @@ def plot_beta_sweep(summary: Sequence[dict], path: str | os.PathLike, title: str
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ccmbrl.evaluation import save_figure
+    from ccmbrl.evaluation.figures import save_figure
 
     def series(key: str) -> tuple[np.ndarray, np.ndarray]:
         mid = np.array([e.get(key, math.nan) for e in summary], dtype=np.float64)

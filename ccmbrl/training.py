@@ -8,7 +8,6 @@ import numbers
 import os
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -17,7 +16,6 @@ from stable_baselines3.common.logger import Image, Logger
 from stable_baselines3.common.utils import configure_logger
 from tqdm.auto import tqdm
 
-from ccmbrl._atomic import atomic_open
 from ccmbrl.models.base import (
     MODELS,
     WorldModel,
@@ -87,6 +85,33 @@ def dataset_tensors(model: WorldModel, dataset: Any) -> dict[str, torch.Tensor]:
         if value is not None:
             out[name] = torch.as_tensor(value).reshape(len(obs))
     return out
+
+
+def model_loss(
+    model: WorldModel, batch: Mapping[str, torch.Tensor]
+) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
+    """``model.loss(batch)`` split into the loss, the floats to log and the latents plugins reuse.
+
+    :param model: the world model
+    :param batch: a training batch
+    :return: ``(loss, info, z)``; ``z`` is what the model returned as ``info["_z"]``
+    """
+    out = model.loss(batch)
+    if not (isinstance(out, tuple) and len(out) == 2 and isinstance(out[1], Mapping)):
+        raise TypeError(
+            f"{type(model).__name__}.loss(batch) returned {type(out).__name__}: return "
+            '(loss, info) with info["_z"] the encoder mean of batch["obs"] (a tensor in the graph)'
+        )
+    loss, info = out
+    info = dict(info)
+    z = info.pop("_z", None)
+    if not torch.is_tensor(z):
+        raise TypeError(
+            f"{type(model).__name__}.loss(batch) returned info without the latents: put the "
+            'encoder mean of batch["obs"] (a tensor, kept in the graph) in info["_z"], so that '
+            "loss plugins such as ControllabilityLoss can reuse it"
+        )
+    return loss, info, z
 
 
 def _whole(value: Any, name: str, example: str) -> int:
@@ -276,9 +301,10 @@ def fit(
     """Train ``model`` on ``dataset`` with Adam on shuffled mini-batches, plus loss plugins.
 
     Each step: ``loss, info = model.loss(batch)``; each plugin adds ``plugin(model, batch, z)``
-    (``z = info["_z"]``, the encoder means); the sum is minimised. Every info item is averaged
-    per epoch, returned, and logged with SB3's logger (``train/*``, ``controllability/*``, plus
-    reconstruction and prediction images).
+    (``z = info["_z"]``, the encoder means); the sum is minimised, and after the optimiser step
+    every plugin with an ``after_step(model)`` method gets it called (auto-β's dual update).
+    Every info item is averaged per epoch, returned, and logged with SB3's logger (``train/*``,
+    ``controllability/*``, plus reconstruction and prediction images).
 
     :param model: the world model (moved to ``device``; left in eval mode)
     :param dataset: a :class:`~ccmbrl.data.TransitionDataset` matching the model
@@ -334,6 +360,7 @@ def fit(
     for p in plugins:
         if not callable(p):
             raise TypeError(f"plugin {p!r} is not callable: a plugin is plugin(model, batch, z)")
+    after_step = [p.after_step for p in plugins if callable(getattr(p, "after_step", None))]
     data = dataset_tensors(model, dataset)
     n = len(data["obs"])
     device = torch.device(device)
@@ -397,8 +424,7 @@ def fit(
                 idx = perm[start : start + int(batch_size)]
                 # uint8 gathered per batch; the model converts to float inside (no float copy of N)
                 batch = {k: v[idx].to(device, non_blocking=True) for k, v in data.items()}
-                loss, info = model.loss(batch)
-                z = info.pop("_z")
+                loss, info, z = model_loss(model, batch)
                 for plugin in plugins:
                     p_loss, p_info = plugin(model, batch, z)
                     loss = loss + p_loss
@@ -431,6 +457,8 @@ def fit(
                         f"{info['train/grad_norm']:.4g}); the model keeps its last good "
                         f"parameters: lower lr={lr!r}, or pass max_grad_norm"
                     )
+                for hook in after_step:  # e.g. auto-β's dual update, once the step is taken
+                    hook(model)
                 n_updates += 1
                 b = len(idx)
                 seen += b
@@ -495,8 +523,8 @@ def evaluate(
 ) -> dict[str, float]:
     """Mean of the model's (and plugins') info items over ``dataset``, without training.
 
-    Plugins are called on a copy-free batch as in :func:`fit`; their losses are not used, and an
-    auto-β plugin's β is left unchanged.
+    Plugins are called on a copy-free batch as in :func:`fit`; their losses are not used, and no
+    ``after_step`` hook runs (an auto-β plugin's β is left unchanged).
 
     :param model: a world model
     :param dataset: a :class:`~ccmbrl.data.TransitionDataset` matching the model
@@ -515,30 +543,10 @@ def evaluate(
     for start in range(0, n, int(batch_size)):
         batch = {k: v[start : start + int(batch_size)].to(device) for k, v in data.items()}
         with torch.no_grad():  # torch.func Jacobians still work inside no_grad
-            _, info = model.loss(batch)
-            z = info.pop("_z")
+            _, info, z = model_loss(model, batch)
             for plugin in plugins:
-                saved = getattr(plugin, "beta", None)
-                _, p_info = plugin(model, batch, z)
-                if saved is not None:
-                    plugin.beta = saved
-                info.update(p_info)
+                info.update(plugin(model, batch, z)[1])
         for k, v in info.items():
             sums[k] = sums.get(k, 0.0) + float(v) * len(batch["obs"])
     model.train(was_training)
     return {k: v / n for k, v in sums.items()}
-
-
-def save_history(history: list[dict[str, float]], path: str | os.PathLike) -> Path:
-    """Write a :func:`fit` history as JSON, atomically.
-
-    :param history: the list :func:`fit` returned
-    :param path: destination ``.json`` file
-    :return: the path written
-    """
-    import json
-
-    path = Path(path)
-    with atomic_open(path) as f:
-        json.dump(history, f, indent=1)
-    return path

@@ -8,7 +8,8 @@ Rerunning resumes: finished (β, seed) cells in the output folder are kept.
 
 import argparse
 
-from ccmbrl.sweep import make_config, run_sweep, summary_table
+from ccmbrl.report import summary_table
+from ccmbrl.sweep import make_config, run_sweep
 
 
 def main() -> None:

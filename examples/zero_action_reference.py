@@ -2,7 +2,8 @@
 
 The sweep's MPC cost Σ θ² + θ̇² + 0.01 u² (``pendulum-hanging`` protocol) is compared against this
 to tell "controls better" from "does less": a controller that leaves the pendulum hanging scores
-close to this number.
+close to this number. It runs through the same evaluator as the sweep, with the zero-action
+controller in place of MPC.
 
     python examples/zero_action_reference.py [--seeds 3] [--dt 0.1]
 """
@@ -15,8 +16,7 @@ import gymnasium as gym
 import numpy as np
 
 import ccmbrl  # noqa: F401  (registers the ids)
-from ccmbrl.envs import reset_to_state
-from ccmbrl.evaluation import get_protocol, quadratic_state_cost
+from ccmbrl.evaluation import ZeroController, evaluate_controller
 
 
 def zero_action_cost(seed: int, dt: float, protocol: str = "pendulum-hanging") -> float:
@@ -27,20 +27,12 @@ def zero_action_cost(seed: int, dt: float, protocol: str = "pendulum-hanging") -
     :param protocol: evaluation protocol name
     :return: mean cost over start states
     """
-    proto = get_protocol(protocol)
     env = gym.make("ccmbrl/PixelPendulum-v1", dt=dt)
-    costs = []
-    for start in proto.start_states(seed):
-        reset_to_state(env, start, seed=seed)
-        states, actions = [], []
-        for _ in range(proto.steps):
-            _, _, _, _, info = env.step(np.zeros(1, dtype=np.float32))
-            states.append(info["state"])
-            actions.append(np.zeros(1))
-        costs.append(quadratic_state_cost(np.array(states), np.array(actions), np.zeros(2),
-                                          angle_indices=(0,)))  # fmt: skip
-    env.close()
-    return float(np.mean(costs))
+    try:
+        result = evaluate_controller(ZeroController(env.action_space), env, protocol, seed=seed)
+    finally:
+        env.close()
+    return result["mpc_cost"]
 
 
 def main() -> None:

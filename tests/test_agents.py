@@ -344,3 +344,12 @@ def test_quadratic_objective_needs_a_pixel_env() -> None:
         MPCAgent("MLP", "Pendulum-v1", objective="quadratic", seed=0, device="cpu")
     with pytest.raises(ValueError, match="objective"):
         MPCAgent("MLP", "Pendulum-v1", objective="bogus", seed=0, device="cpu")
+
+
+def test_predict_refuses_torch_tensors_and_empty_batches() -> None:
+    agent = _agent()
+    obs, _ = _env().reset(seed=0)
+    with pytest.raises(TypeError, match="numpy"):
+        agent.predict(torch.as_tensor(obs))
+    with pytest.raises(ValueError, match="empty"):
+        agent.predict(np.zeros((0, *obs.shape), dtype=obs.dtype))

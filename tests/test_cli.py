@@ -99,6 +99,43 @@ def test_collect_train_evaluate_chain(capsys, tmp_path):
     assert {"mpc_cost", "return", "time_in_goal", "log_det_W", "log_min_eig_W"} <= set(report)
 
 
+def test_train_at_beta_zero_still_logs_controllability(capsys, tmp_path):
+    """One meaning of β = 0 everywhere: the plugin stays, measured without gradients."""
+    model = tmp_path / "m.pt"
+    code, out, err = run(
+        capsys, "train", "--env", "ccmbrl/PixelPendulum-v1", "--n", "32", "--epochs", "1",
+        "--batch-size", "16", "--beta", "0", "--tensorboard-log", str(tmp_path / "runs"),
+        "--out", str(model), "-q",
+    )  # fmt: skip
+    assert code == 0, err
+    last = json.loads(out.split("last epoch: ", 1)[1])
+    assert last["controllability/beta"] == 0.0 and "controllability/log_det_W" in last
+
+
+def test_evaluate_takes_the_presets_scoring_settings():
+    parser = cli.build_parser()
+    args = parser.parse_args(["evaluate", "--env", "ccmbrl/PixelCartPole-v1", "--model", "oracle"])
+    cfg = cli.eval_config(args, "ccmbrl/PixelCartPole-v1")
+    from ccmbrl.sweep import PRESETS
+
+    preset = PRESETS["ccmbrl/PixelCartPole-v1"]
+    assert (cfg.eval_protocol, cfg.state_R, cfg.planner) == ("cartpole", 1.0, "cem")
+    assert cfg.planner_kwargs == preset.planner_kwargs and cfg.n_starts == preset.n_starts
+    # another planner does not inherit the preset's CEM settings; flags win
+    args = parser.parse_args([
+        "evaluate", "--env", "ccmbrl/PixelCartPole-v1", "--model", "m.pt", "--planner", "mppi",
+        "--horizon", "7", "--state-r", "0.5",
+    ])  # fmt: skip
+    cfg = cli.eval_config(args, "ccmbrl/PixelCartPole-v1")
+    assert (cfg.planner, cfg.planner_kwargs, cfg.state_R) == ("mppi", {"horizon": 7}, 0.5)
+    # another protocol brings its own start count
+    args = parser.parse_args([
+        "evaluate", "--env", "ccmbrl/PixelPendulum-v1", "--model", "m.pt",
+        "--protocol", "pendulum-swingup",
+    ])  # fmt: skip
+    assert cli.eval_config(args, "ccmbrl/PixelPendulum-v1").n_starts == 10
+
+
 def test_sweep_budget_flags_reach_the_config(capsys, tmp_path, monkeypatch):
     import ccmbrl.sweep as sweep
 
@@ -137,9 +174,9 @@ def test_version(capsys):
 @pytest.mark.parametrize(
     "name, expected",
     [
-        ("train", ["(default: 20)", "(default: 0.0003)", "{models}", "(default: E2C)",
+        ("train", ["(default: the recipe's)", "{models}", "(default: E2C)",
                    "--seed SEED", "seed of data", "ln λmin W", "(default: log_det)"]),
-        ("evaluate", ["(default: cem)", "seed of the start"]),
+        ("evaluate", ["(default: the sweep preset's, with its settings)", "seed of the start"]),
         ("collect", ["{uniform,rollout}", "(default: uniform)", "(default: 15000)"]),
         ("sweep", ["{finetune,scratch}", "(default: finetune)", "--fresh", "{local,ray}"]),
         ("demo", ["--threads N|auto", "(default: auto)", "(default: demo_out)"]),

@@ -244,3 +244,28 @@ def test_frame_ae_bad_arguments():
         FrameAE((2, 8, 8), 1, position_dim=3)
     with pytest.raises(ValueError, match="latent_dim"):
         FrameAE((2, 8, 8), 1, latent_dim=3)
+
+
+# -- probes ---------------------------------------------------------------------------------------
+def test_probe_r2_reads_the_state_from_an_oracle_like_latent(pixel_data):
+    from ccmbrl.planning import StateOracle
+    from ccmbrl.probes import ProbeCallback, probe_r2
+
+    env, ds = pixel_data
+
+    class StateAsLatent(StateOracle):
+        """Encodes the dataset row's own state: a perfect latent."""
+
+        def encode(self, obs):
+            return super().encode(ds.state[: len(obs)])
+
+    r2 = probe_r2(StateAsLatent(env=env), ds, quadratic=False)
+    assert set(r2) == {"probe/r2_cos_x0", "probe/r2_sin_x0", "probe/r2_x1"}
+    assert min(r2.values()) > 0.999
+    torch.manual_seed(0)
+    untrained = FrameAE.for_env(env, dynamics_kwargs={"hidden": 8})
+    cb = ProbeCallback(ds)
+    cb(1, {}, untrained)
+    assert cb.history[0]["probe/r2_x1"] < 0.9  # an untrained code does not hold the velocity
+    with pytest.raises(ValueError, match="every"):
+        ProbeCallback(ds, every=0)

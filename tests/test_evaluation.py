@@ -12,6 +12,7 @@ from ccmbrl import evaluation as ev
 from ccmbrl.data import collect
 from ccmbrl.models import E2C
 from ccmbrl.planning import StateOracle, make_planner
+from ccmbrl.tasks import get_task
 
 ENV_IDS = ["ccmbrl/PixelPendulum-v1", "ccmbrl/PixelCartPole-v1"]
 PROTOCOL_FOR = {
@@ -40,7 +41,7 @@ def test_protocol_start_states_seeded_and_in_range(name):
     a, b = p.start_states(seed=3), p.start_states(seed=3)
     assert a.shape == (p.n_starts, len(p.start_low))
     np.testing.assert_array_equal(a, b)
-    idx = ev.GOAL_ANGLE_INDEX[p.base_id]
+    idx = get_task(p.base_id).goal_angle_index
     lo, hi = p.start_low[idx], p.start_high[idx]
     theta = np.abs(a[:, idx]) if p.mirror else a[:, idx]
     assert np.all(theta >= lo - 1e-12) and np.all(theta <= hi + 1e-12)
@@ -175,8 +176,8 @@ def test_prediction_strip_png(tmp_path, env_id):
 
 def test_strip_starts_follow_paper():
     # π/4 from the bottom in Gymnasium's convention (θ = 0 is up); cart-pole π/10 from the top
-    assert ev.STRIP_STARTS["Pendulum-v1"] == pytest.approx((math.pi - math.pi / 4, 0.0))
-    assert ev.STRIP_STARTS["CartPole-v1"][2] == pytest.approx(math.pi / 10)
+    assert get_task("Pendulum-v1").strip_start == pytest.approx((math.pi - math.pi / 4, 0.0))
+    assert get_task("CartPole-v1").strip_start[2] == pytest.approx(math.pi / 10)
 
 
 def test_prediction_error_survives_a_diverging_model(pendulum):

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from ccmbrl.control import log_det_gramian, log_min_eig_gramian
-from ccmbrl.losses import ControllabilityLoss, controllability_metrics
+from ccmbrl.losses import ControllabilityLoss
 from ccmbrl.models import E2C, MODELS, WorldModel
 from ccmbrl.models.nets import ConvWorldModel
 
@@ -67,31 +67,42 @@ def test_beta_zero_logs_without_graph():
     loss, info = ControllabilityLoss(beta=0.0)(model, batch, z)
     assert loss.item() == 0.0 and not loss.requires_grad
     assert info["controllability/beta"] == 0.0 and "controllability/log_det_W" in info
-    metrics = controllability_metrics(model, z.detach(), batch["action"])
-    assert metrics["controllability/log_det_W"] == pytest.approx(
-        info["controllability/log_det_W"], rel=1e-6
-    )
+    # the same numbers as the plugin at β > 0 reports with its graph
+    _, with_graph = ControllabilityLoss(beta=0.5)(model, batch, z)
+    for key in ("controllability/log_det_W", "controllability/log_min_eig_W"):
+        assert info[key] == pytest.approx(with_graph[key], rel=1e-6)
 
 
 def test_auto_beta_dual_ascent():
     model, batch, z = _setup("E2C")
     value = ControllabilityLoss(beta=0.0)(model, batch, z)[1]["controllability/log_det_W"]
-    # target above the current value: β rises by η·(target − value) each call
+    # target above the current value: β rises by η·(target − value) after each optimiser step
     up = ControllabilityLoss(beta="auto", target=value + 10.0, beta_lr=0.1)
     assert up.beta == 0.0
     _, info = up(model, batch, z)
     assert info["controllability/beta"] == 0.0  # the β used for this step is logged
+    assert up.beta == 0.0  # the call itself leaves β alone: the update is after the step
+    up.after_step(model)
+    assert up.beta == pytest.approx(1.0, rel=1e-4)
+    up.after_step(model)  # no new batch: nothing to update on
     assert up.beta == pytest.approx(1.0, rel=1e-4)
     up(model, batch, z)
+    up.after_step(model)
     assert up.beta == pytest.approx(2.0, rel=1e-4)
     # target below: β falls and is clipped at 0
     down = ControllabilityLoss(beta="auto", target=value - 10.0, beta_lr=0.1, beta_init=0.5)
     down(model, batch, z)
+    down.after_step(model)
     assert down.beta == 0.0
     capped = ControllabilityLoss(beta="auto", target=value + 1e6, beta_lr=1.0, beta_max=3.0)
     capped(model, batch, z)
+    capped.after_step(model)
     assert capped.beta == 3.0
     assert "auto" in repr(up)
+    fixed = ControllabilityLoss(beta=0.5)
+    fixed(model, batch, z)
+    fixed.after_step(model)
+    assert fixed.beta == 0.5
 
 
 def test_bad_input():

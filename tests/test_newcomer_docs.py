@@ -130,7 +130,7 @@ def small_budgets(monkeypatch, tmp_path):
     monkeypatch.setattr(sb3_eval, "evaluate_policy", evaluate_policy)
     tiny = dict(n_train=64, n_eval_data=32, epochs_base=1, epochs_finetune=1, n_starts=1,
                 eval_steps=3, n_pred=2, k_max=3)  # fmt: skip
-    monkeypatch.setattr(sweep_mod, "QUICK", tiny)
+    monkeypatch.setattr(sweep_mod.config, "QUICK", tiny)  # what make_config(quick=True) reads
     registries = [gymnasium.registry, MODELS, samplers._SAMPLERS]
     saved = [dict(r) for r in registries]
     yield

@@ -270,11 +270,11 @@ def test_report_does_not_import_the_sweep_nor_know_its_layout():
 
 
 def test_beta_sweep_figure_has_legend_seed_count_and_a_tick_per_beta(monkeypatch, tmp_path):
-    import ccmbrl.evaluation as ev
+    import ccmbrl.evaluation.figures as figures
     from ccmbrl.report import plot_beta_sweep
 
     figs = []
-    monkeypatch.setattr(ev, "save_figure", lambda fig, path: figs.append(fig) or path)
+    monkeypatch.setattr(figures, "save_figure", lambda fig, path: figs.append(fig) or path)
     rows = [
         {"beta": b, "seed": s, "mpc_cost": 10.0 + b + s, "log_min_eig_W": -5.0 + b,
          "mpc_cost_per_start": [10.0 + b + s, 11.0 + b]}

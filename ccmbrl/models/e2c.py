@@ -12,7 +12,6 @@ from ccmbrl.models.nets import (
     ConvDecoder,
     ConvEncoder,
     ConvWorldModel,
-    bernoulli_nll,  # noqa: F401  (defined here before; kept importable from this module)
     resolve_architecture,
     transition_mlp,
 )
@@ -21,11 +20,12 @@ TRANSITION_FORMS = ("full", "rank1")
 JACOBIANS = ("model", "autograd")
 
 #: Per-architecture defaults (paper appendix and REFERENCE.md): latent size and the KL weight λ of
-#: the transition term, plus the learning rate and batch size the paper trained with.
+#: the transition term. Training settings live in the recipes (``ccmbrl.recipes``) and the sweep
+#: presets (``ccmbrl.sweep.PRESETS``).
 PRESETS: dict[str, dict[str, Any]] = {
-    "pendulum": {"latent_dim": 2, "lam": 0.45, "lr": 3e-4, "batch_size": 256},
-    "cartpole": {"latent_dim": 4, "lam": 1.0, "lr": 1e-4, "batch_size": 64},
-    "generic": {"latent_dim": 4, "lam": 0.45, "lr": 3e-4, "batch_size": 256},
+    "pendulum": {"latent_dim": 2, "lam": 0.45},
+    "cartpole": {"latent_dim": 4, "lam": 1.0},
+    "generic": {"latent_dim": 4, "lam": 0.45},
 }
 
 
@@ -49,6 +49,11 @@ class E2C(ConvWorldModel):
     :param lam: weight λ of the transition KL (default: the preset, 0.45 for the pendulum)
     :param hidden: width of the transition MLP's two hidden layers
     """
+
+    #: The recipe of :func:`ccmbrl.recipes.train_model`: small batches and a large step, the only
+    #: setting measured here that leaves E2C's mean-image plateau within a 2-core budget
+    #: (docs/results.md; the paper's batch 256 / lr 3e-4 stalls for the whole budget).
+    train_defaults = {"epochs": 10, "batch_size": 32, "lr": 2e-3}
 
     def __init__(
         self,

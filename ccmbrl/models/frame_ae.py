@@ -14,6 +14,7 @@ pendulum's velocity (probe R² θ̇ 0.08 / 0.004), and nothing plans without it.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -82,6 +83,10 @@ class FrameAE(WorldModel):
         configuration space of a pendulum-like rotor is S¹, so a flat code must fold or tear it
     :param velocity_scale: ``s``, scale of the frame difference in the latent
     :param hidden: width of the encoder's and decoder's hidden layers
+    :param blur: standard deviation (in pooled pixels) of a Gaussian blur applied to every frame
+        before it is encoded and as the reconstruction target: a thin rod's pixels barely overlap
+        between nearby angles, so an unblurred pixel loss gives almost no gradient towards the
+        right angle; blurring widens that basin
     :param encoder: ``"keypoints"`` (:class:`SpatialSoftmaxEncoder`) or ``"mlp"`` (an MLP on
         the pixels)
     :param downsample: average-pool each frame by this factor before encoding, and reconstruct
@@ -90,6 +95,11 @@ class FrameAE(WorldModel):
         (``hidden``, ``layers``, ``ensemble``, ``termination``, ...)
     :param keypoint_temperature: initial softmax temperature of the keypoint encoder
     """
+
+    #: The recipe of :func:`ccmbrl.recipes.train_model`: 15 epochs of the autoencoder, then 60
+    #: epochs of the inner dynamics on the frozen latents (measured on the pendulum swing-up,
+    #: docs/why-control.md).
+    train_defaults = {"epochs": 15, "batch_size": 128, "lr": 1e-3, "dynamics_epochs": 60}
 
     def __init__(
         self,
@@ -101,6 +111,7 @@ class FrameAE(WorldModel):
         circle: bool = True,
         velocity_scale: float = 4.0,
         hidden: int = 256,
+        blur: float = 1.5,
         encoder: str = "keypoints",
         downsample: int = 2,
         dynamics_kwargs: dict[str, Any] | None = None,
@@ -133,6 +144,12 @@ class FrameAE(WorldModel):
                 f"{obs_shape[1:]}"
             )
         self.frame_shape = (obs_shape[1] // self.downsample, obs_shape[2] // self.downsample)
+        self.blur = float(blur)
+        if not self.blur >= 0:
+            raise ValueError(f"blur={blur!r} must be >= 0 (0: no blur)")
+        radius = max(1, int(math.ceil(3 * self.blur)))
+        taps = torch.exp(-0.5 * (torch.arange(-radius, radius + 1) / max(self.blur, 1e-6)) ** 2)
+        self.register_buffer("blur_taps", taps / taps.sum())
         pixels = self.frame_shape[0] * self.frame_shape[1]
         # The mean frame (set from the data by prepare): the encoder sees the deviation from it and
         # the decoder predicts logits around it, so training starts past the mean-image plateau.
@@ -192,6 +209,7 @@ class FrameAE(WorldModel):
             "circle": self.circle,
             "velocity_scale": self.velocity_scale,
             "hidden": self.hidden,
+            "blur": self.blur,
             "encoder": self.encoder_kind,
             "downsample": self.downsample,
             "dynamics_kwargs": self.dynamics_kwargs,
@@ -207,6 +225,13 @@ class FrameAE(WorldModel):
             lead = x.shape[:-2]
             x = nn.functional.avg_pool2d(x.reshape(-1, 1, *x.shape[-2:]), self.downsample)
             x = x.reshape(*lead, *self.frame_shape)
+        if self.blur > 0:  # separable Gaussian; replicate padding keeps the white border white
+            lead = x.shape[:-2]
+            k, r = self.blur_taps, (len(self.blur_taps) - 1) // 2
+            y = nn.functional.pad(x.reshape(-1, 1, *x.shape[-2:]), (r, r, r, r), mode="replicate")
+            y = nn.functional.conv2d(y, k.view(1, 1, 1, -1))
+            y = nn.functional.conv2d(y, k.view(1, 1, -1, 1))
+            x = y.reshape(*lead, *self.frame_shape)
         return x.flatten(-2)
 
     def _code(self, pixels: torch.Tensor) -> torch.Tensor:

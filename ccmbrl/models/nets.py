@@ -16,11 +16,9 @@ from torch import nn
 
 from ccmbrl.models.base import WorldModel
 
-#: Use channels_last memory format in the conv stacks: oneDNN's faster kernels on CPU (measured in
-#: benchmarks/bench_training.py, which also times the contiguous format by switching this off).
-CHANNELS_LAST = True
-
-_FORMAT = lambda: torch.channels_last if CHANNELS_LAST else torch.contiguous_format  # noqa: E731
+#: Memory format of the conv stacks: channels_last runs oneDNN's faster kernels on CPU (measured in
+#: benchmarks/bench_training.py, which times the contiguous format through set_memory_format).
+MEMORY_FORMAT = torch.channels_last
 
 #: Architecture names accepted by the models; ``"auto"`` picks one from the observation shape.
 ARCHITECTURES = ("auto", "pendulum", "cartpole", "generic")
@@ -91,11 +89,12 @@ class ConvEncoder(nn.Module):
             nn.ReLU(),
             nn.Linear(hidden, out_dim),
         )
-        self.to(memory_format=_FORMAT())  # see CHANNELS_LAST
+        self.memory_format = MEMORY_FORMAT
+        self.to(memory_format=self.memory_format)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """:param x: ``(B, F, H, W)`` floats; :return: ``(B, out_dim)``"""
-        return self.net(x.contiguous(memory_format=_FORMAT()))
+        return self.net(x.contiguous(memory_format=self.memory_format))
 
 
 class ConvDecoder(nn.Module):
@@ -147,12 +146,27 @@ class ConvDecoder(nn.Module):
             nn.Linear(latent_dim, hidden), nn.ReLU(), nn.Linear(hidden, c * h * w), nn.ReLU()
         )
         self.net = nn.Sequential(*layers)
-        self.to(memory_format=_FORMAT())  # see CHANNELS_LAST
+        self.memory_format = MEMORY_FORMAT
+        self.to(memory_format=self.memory_format)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         """:param z: ``(B, n)``; :return: logits ``(B, F, H, W)``"""
         x = self.fc(z).reshape(z.shape[0], *self.feature_shape)
-        return self.net(x.contiguous(memory_format=_FORMAT())).contiguous()
+        return self.net(x.contiguous(memory_format=self.memory_format)).contiguous()
+
+
+def set_memory_format(model: nn.Module, memory_format: torch.memory_format) -> nn.Module:
+    """Put every conv stack of ``model`` (weights and the inputs they take) in ``memory_format``.
+
+    :param model: a model with :class:`ConvEncoder` / :class:`ConvDecoder` submodules
+    :param memory_format: e.g. ``torch.contiguous_format`` (the default is :data:`MEMORY_FORMAT`)
+    :return: the model
+    """
+    for module in model.modules():
+        if isinstance(module, (ConvEncoder, ConvDecoder)):
+            module.memory_format = memory_format
+            module.to(memory_format=memory_format)
+    return model
 
 
 def bernoulli_nll(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,262 @@
+"""The subcommands of ``ccmbrl``, each a thin layer over a library function."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from ccmbrl.cli.args import (
+    CLIError,
+    _betas,
+    _make_env,
+    check_env_id,
+    check_out_dir,
+    check_out_file,
+    check_positive,
+    load_model_arg,
+    parse_env_kwargs,
+)
+
+DEMO_ENV = "ccmbrl/PixelPendulum-v1"
+
+
+def _sweep(args: argparse.Namespace, env_id: str, betas: list[float], out: Path, **kwargs) -> int:
+    """Run :func:`ccmbrl.sweep.run_sweep` with the shared flags, then print its summary."""
+    from ccmbrl.report import summary_table
+    from ccmbrl.sweep import run_sweep
+
+    result = run_sweep(
+        env_id,
+        betas,
+        out=out,
+        workers=args.workers,
+        fresh=args.fresh,
+        threads=args.threads,
+        progress_bar=not args.quiet,
+        verbose=1,
+        **kwargs,
+    )
+    print(summary_table(result["summary"]))
+    oracle = result.get("oracle")
+    if oracle:
+        print(
+            f"\nStateOracle (same planner): time in goal {oracle['time_in_goal']:.3g}, "
+            f"MPC cost {oracle['mpc_cost']:.4g}"
+        )
+    print(f"\nwritten under {out}/:")
+    for name, path in sorted(result["paths"].items()):
+        print(f"  {name:8s} {path}")
+    print(f"  runs     {out / 'runs'}   (tensorboard --logdir {out / 'runs'})")
+    print(
+        f"\n{result['reused']} of {result['cells']} cells reused; "
+        f"wall time {result['wall_s']:.0f} s"
+    )
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """``ccmbrl demo``: β = 0 vs β = 0.5 on the pendulum at a small budget."""
+    from ccmbrl.sweep import DEMO, make_config
+
+    out = check_out_dir(args.out)
+    cfg = make_config(DEMO_ENV, **DEMO)
+    if not args.quiet:
+        print(
+            f"ccmbrl demo: {DEMO_ENV} (dt = 0.1), β = 0 vs β = 0.5, fine-tuned from one base model "
+            f"({cfg.n_train} transitions, {cfg.epochs_base}+{cfg.epochs_finetune} epochs), "
+            f"MPC from {cfg.n_starts} hanging starts; results in {out}/"
+        )
+    return _sweep(args, DEMO_ENV, [0.0, 0.5], out, seeds=1, protocol="finetune", config=cfg)
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    """``ccmbrl collect``: a TransitionDataset on disk."""
+    from ccmbrl.data import collect
+
+    env_id = check_env_id(args.env)
+    out = check_out_file(args.out)
+    env = _make_env(env_id, args.env_kwarg)
+    ds = collect(env, args.n, sampler=args.sampler, seed=args.seed, progress_bar=not args.quiet)
+    env.close()
+    path = ds.save(out)
+    print(f"{len(ds)} transitions of {env_id} written to {path or out}")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """``ccmbrl train``: fit a world model with its recipe and the controllability regulariser."""
+    import torch
+
+    from ccmbrl.data import TransitionDataset, collect
+    from ccmbrl.losses import ControllabilityLoss
+    from ccmbrl.models import model_class
+    from ccmbrl.recipes import train_model
+
+    env_id = check_env_id(args.env)
+    out = check_out_file(args.out)
+    if args.beta < 0 or not math.isfinite(args.beta):
+        raise CLIError(f"--beta {args.beta} must be a finite number ≥ 0")
+    check_positive(args, "epochs", "batch_size", "n")
+    if args.lr is not None and not (args.lr > 0 and math.isfinite(args.lr)):
+        raise CLIError(f"--lr {args.lr} must be a finite number > 0, e.g. --lr 3e-4")
+    ckpt = out if out.suffix else out.with_suffix(".pt")  # where model.save writes --out
+    resume = None
+    if args.resume is not None:
+        resume = ckpt if args.resume is True else Path(args.resume)
+        if not resume.is_file():
+            raise CLIError(
+                f"--resume: no checkpoint at {str(resume)!r} (train writes one to --out after "
+                "every epoch): drop --resume to start afresh"
+            )
+        if args.init_from:
+            raise CLIError("pass --resume or --init-from, not both")
+    init_from = load_model_arg(args.init_from, "--init-from") if args.init_from else None
+    env = _make_env(env_id, args.env_kwarg)
+    if args.data:
+        if not Path(args.data).exists():
+            raise CLIError(f"--data {args.data!r} does not exist: run `ccmbrl collect` first")
+        ds = TransitionDataset.load(args.data)
+    else:
+        ds = collect(env, args.n, sampler="uniform", seed=args.seed, progress_bar=not args.quiet)
+    torch.manual_seed(args.seed)
+    model = model_class(args.model).for_env(env)
+    env.close()
+    # β = 0 keeps the plugin too (measured without gradients): every run logs controllability/*
+    plugins = [ControllabilityLoss(beta=args.beta, criterion=args.criterion)]
+    history = train_model(
+        model,
+        ds,
+        plugins=plugins,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        tensorboard_log=args.tensorboard_log,
+        tb_log_name=f"{args.model}_beta{args.beta:g}",
+        init_from=init_from,
+        checkpoint=ckpt,
+        resume=resume,
+        progress_bar=not args.quiet,
+    )
+    if hasattr(model, "fit_dynamics"):  # the recipe refitted the dynamics after the checkpoints
+        model.save(ckpt)
+    last = {k: round(v, 4) for k, v in history[-1].items() if isinstance(v, float)}
+    print(f"model written to {ckpt}; last epoch: {json.dumps(last)}")
+    return 0
+
+
+def eval_config(args: argparse.Namespace, env_id: str) -> Any:
+    """The sweep config ``ccmbrl evaluate`` scores with: the env's preset, with the flags given.
+
+    The preset's planner settings apply to the preset's planner only, and its start count to its
+    own protocol (another ``--protocol`` brings its own).
+
+    :param args: parsed ``evaluate`` arguments
+    :param env_id: the env id
+    :return: a :class:`ccmbrl.sweep.SweepConfig`
+    """
+    from ccmbrl import evaluation as ev
+    from ccmbrl.sweep import make_config
+
+    preset = make_config(env_id)
+    protocol = ev.get_protocol(args.protocol or preset.eval_protocol)
+    planner = args.planner or preset.planner
+    planner_kwargs = dict(preset.planner_kwargs) if planner == preset.planner else {}
+    if args.horizon is not None:
+        planner_kwargs["horizon"] = args.horizon
+    same = protocol.name == preset.eval_protocol
+    return make_config(
+        env_id,
+        env_kwargs=parse_env_kwargs(args.env_kwarg, env_id),
+        eval_protocol=protocol.name,
+        planner=planner,
+        planner_kwargs=planner_kwargs,
+        n_starts=args.starts or (None if same else protocol.n_starts),
+        eval_steps=args.steps,
+        state_R=args.state_r,
+    )
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """``ccmbrl evaluate``: MPC cost, return, time-in-goal (and controllability) of a model, scored
+    as the sweep scores it (:func:`ccmbrl.sweep.control_scores`)."""
+    from ccmbrl import evaluation as ev
+    from ccmbrl.sweep import control_scores
+
+    env_id = check_env_id(args.env)
+    check_positive(args, "horizon", "steps", "starts")
+    env = _make_env(env_id, args.env_kwarg)
+    cfg = eval_config(args, env_id)
+    model = None if args.model == "oracle" else load_model_arg(args.model, "--model")
+    res = control_scores(cfg, env, model, seed=args.seed, progress_bar=not args.quiet)
+    report = {k: v for k, v in res.items() if not k.endswith("_per_start")}
+    if args.data and model is not None:
+        from ccmbrl.data import TransitionDataset
+
+        report.update(ev.model_controllability(model, TransitionDataset.load(args.data)))
+    horizon = cfg.planner_kwargs.get("horizon", ev.get_protocol(cfg.eval_protocol).horizon)
+    report = {"protocol": cfg.eval_protocol, "planner": cfg.planner, "horizon": horizon, **report}
+    print(json.dumps(report, indent=1))
+    return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """``ccmbrl sweep``: the β sweep, resumable, with its report."""
+    from ccmbrl.sweep import make_config
+
+    env_id = check_env_id(args.env)
+    betas = _betas(args.betas)
+    if args.seeds < 1:
+        raise CLIError(f"--seeds {args.seeds} must be at least 1")
+    check_positive(args, "n_train", "starts", "steps", "batch_size")
+    out = check_out_dir(args.out)
+    overrides = {
+        "n_train": args.n_train,
+        "epochs_base": args.epochs_base,
+        "epochs_finetune": args.epochs_finetune,
+        "n_starts": args.starts,
+        "eval_steps": args.steps,
+        "batch_size": args.batch_size,
+        "lr": args.lr,
+    }
+    if args.env_kwarg is not None:
+        overrides["env_kwargs"] = parse_env_kwargs(args.env_kwarg, env_id)
+    if args.model_kwarg:
+        overrides["model_kwargs"] = parse_env_kwargs(args.model_kwarg, env_id)
+    cfg = make_config(env_id, quick=args.quick, **overrides)
+    return _sweep(
+        args,
+        env_id,
+        betas,
+        out,
+        seeds=args.seeds,
+        protocol=args.protocol,
+        backend=args.backend,
+        config=cfg,
+        oracle=not args.no_oracle,
+    )
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    """``ccmbrl compare``: MPC agent vs SB3 model-free agents (:func:`ccmbrl.compare.compare`)."""
+    from ccmbrl.compare import compare
+
+    env_id = check_env_id(args.env)
+    out = check_out_dir(args.out)
+    algos = [a.strip() for a in args.algos.split(",") if a.strip()] if args.algos else None
+    result = compare(
+        env_id,
+        args.timesteps,
+        algos=algos,
+        tensorboard_log=str(out / "runs"),
+        seed=args.seed,
+        n_eval_episodes=args.episodes,
+        progress_bar=not args.quiet,
+        print_table=True,
+    )
+    result.save(out / "compare.json")
+    print(f"\nwritten: {out / 'compare.json'}; TensorBoard: tensorboard --logdir {out / 'runs'}")
+    return 0

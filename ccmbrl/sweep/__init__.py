@@ -1,0 +1,243 @@
+"""β sweeps: the paper's experiment (figure 2) as one resumable function, :func:`run_sweep`.
+
+For every seed and every β a world model is trained with ``ControllabilityLoss(beta=β)`` and
+measured with :mod:`ccmbrl.evaluation` (MPC cost, return, time-in-goal, ln det W, ln λ_min W,
+k-step prediction error). Two protocols:
+
+- ``"finetune"`` (the paper's): per seed one base model at β = 0, then every β (β = 0 included)
+  fine-tuned from it, so the β = 0 row is a fine-tuned model of the same budget as the others;
+- ``"scratch"``: every β trained from initialisation for ``epochs_base + epochs_finetune``.
+
+Every cached result carries the settings that shaped it and their hash: each finished (β, seed)
+cell (``OUT/cells/*.json``, written atomically as soon as it is done), each dataset
+(``OUT/data/*``), base model (``OUT/models/seed*/base.pt``) and the oracle reference. A rerun
+reuses what matches, so an interrupted sweep resumes where it stopped, and says how many cells it
+reused; a cached result of other settings is refused with a message naming the settings that
+differ, or recomputed with ``fresh=True`` (``--fresh``). ``results.csv``, ``summary.md`` and
+``beta_sweep.png`` (:mod:`ccmbrl.report`) and the prediction strip are rebuilt from the cells of
+the run at the end; every cell keeps its own wall time. Backends: a local process pool (default)
+or Ray Tune (``pip install 'ccmbrl[ray]'``).
+
+Folder layout (owned by this module)::
+
+    OUT/config.json            the run's settings and their hash
+    OUT/cells/beta<β>_seed<s>.json   one result row, with its settings and wall times
+    OUT/data/{train,eval}_seed<s>/   datasets (+ .settings.json beside them)
+    OUT/models/seed<s>/base.pt, beta<β>.pt   models (+ base.json: the base model's settings)
+    OUT/runs/<name>/           TensorBoard runs (SB3 logger; train/* and eval/* on one step axis)
+    OUT/oracle.json            the StateOracle reference, with its settings
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ccmbrl.report import summarize, write_json, write_report
+from ccmbrl.sweep.backends import _map
+from ccmbrl.sweep.cells import _dataset, _strip, control_scores, oracle_result, run_base, run_cell
+from ccmbrl.sweep.config import (
+    DEMO,
+    PAPER_BETAS,
+    PRESETS,
+    PROTOCOLS,
+    QUICK,
+    SweepConfig,
+    make_config,
+    parse_betas,
+)
+from ccmbrl.sweep.layout import (
+    CacheMismatchError,
+    _base_meta,
+    _cached,
+    _mismatch_message,
+    _model_path,
+    _read_json,
+    _remove,
+    cell_settings,
+    load_cells,
+    settings_hash,
+)
+
+__all__ = [
+    "DEMO",
+    "PAPER_BETAS",
+    "PRESETS",
+    "PROTOCOLS",
+    "QUICK",
+    "CacheMismatchError",
+    "SweepConfig",
+    "cell_settings",
+    "control_scores",
+    "load_cells",
+    "make_config",
+    "oracle_result",
+    "parse_betas",
+    "run_base",
+    "run_cell",
+    "run_sweep",
+    "settings_hash",
+]
+
+
+def run_sweep(
+    env_id: str,
+    betas: Sequence[float] | str = (0.0, 0.5),
+    seeds: int | Sequence[int] = 1,
+    *,
+    protocol: str = "finetune",
+    out: str | os.PathLike = "sweep_out",
+    quick: bool = False,
+    backend: str = "local",
+    workers: int | None = None,
+    config: SweepConfig | None = None,
+    strip_beta: float | None = None,
+    oracle: bool = True,
+    fresh: bool = False,
+    threads: int | str = "auto",
+    progress_bar: bool = True,
+    verbose: int = 1,
+) -> dict[str, Any]:
+    """Train and evaluate one model per (β, seed), then write the sweep's report under ``out``.
+
+    Finished cells of the same settings are reused; cached results of other settings are
+    refused (:class:`CacheMismatchError`, naming the differing settings) unless ``fresh``.
+
+    :param env_id: pixel env id (presets in :data:`PRESETS`)
+    :param betas: β values (β = 0 is added when missing: it is the reference)
+    :param seeds: a number of seeds (``0 … N−1``) or explicit seeds
+    :param protocol: ``"finetune"`` (the paper's) or ``"scratch"``
+    :param out: output folder (results.csv, summary.md, beta_sweep.png, strip.png, runs/, ...)
+    :param quick: tiny budget (:data:`QUICK`)
+    :param backend: ``"local"`` (process pool) or ``"ray"`` (Ray Tune)
+    :param workers: parallel worker processes (default: the CPU count)
+    :param config: a full :class:`SweepConfig` (overrides ``env_id``'s preset and ``quick``)
+    :param strip_beta: the β > 0 column of the prediction strip (default: the one nearest 0.5)
+    :param oracle: also measure the ``StateOracle`` with the same planner and protocol
+    :param fresh: recompute cached results whose settings differ (instead of refusing them);
+        results of the same settings are still reused
+    :param threads: torch threads per worker: ``"auto"`` (training: the idle cores shared among
+        the workers running at once; evaluation: 1, see :mod:`ccmbrl.threads`) or a number
+    :param progress_bar: show a progress bar (one step per epoch and per evaluation)
+    :param verbose: 1: print what is reused and computed; 0: nothing
+    :return: ``{"rows", "summary", "paths", "config", "oracle", "reused", "cells", "wall_s"}``
+    """
+    from tqdm.auto import tqdm
+
+    from ccmbrl.threads import idle_cores, resolve_threads
+
+    t0 = time.perf_counter()
+    betas = parse_betas(betas) if isinstance(betas, str) else parse_betas(list(betas))
+    if 0.0 not in betas:
+        betas = [0.0, *betas]
+    seed_list = list(range(int(seeds))) if isinstance(seeds, (int, np.integer)) else list(seeds)
+    if not seed_list or any(int(s) < 0 for s in seed_list):
+        raise ValueError(f"seeds={seeds!r}: pass a positive count or a list of seeds ≥ 0")
+    seed_list = [int(s) for s in seed_list]
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol={protocol!r} is unknown: choose one of {PROTOCOLS}")
+    if backend not in ("local", "ray"):
+        raise ValueError(f"backend={backend!r} is unknown: choose 'local' or 'ray'")
+    workers = int(workers or os.cpu_count() or 1)
+    if workers < 1:
+        raise ValueError(f"workers={workers} must be at least 1")
+    resolve_threads(threads)  # checks the value before any work
+    idle = idle_cores()  # before this run loads the cores itself
+    cfg = config or make_config(env_id, quick=quick)
+    out = Path(out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+
+    cells = [(b, s) for s in seed_list for b in betas]
+    cached = _cached(cfg, out, protocol, cells, seed_list, oracle)
+    stale = [c for c in cached if c.stored != c.wanted]
+    if stale and not fresh:
+        raise CacheMismatchError(_mismatch_message(out, stale))
+    for c in stale:
+        _remove(c.paths)
+    done = {(c.wanted["beta"], c.wanted["seed"]) for c in cached if c.kind == "cell"} - {
+        (c.wanted["beta"], c.wanted["seed"]) for c in stale if c.kind == "cell"
+    }
+    todo = [(b, s) for b, s in cells if (b, s) not in done]
+    reused = len(cells) - len(todo)
+    if verbose:
+        redo = f" ({len(stale)} cached results of other settings removed: --fresh)" if stale else ""
+        print(f"{reused} of {len(cells)} cells reused, {len(todo)} to compute{redo}", flush=True)
+    run_settings = {"protocol": protocol, **dataclasses.asdict(cfg)}
+    write_json(out / "config.json", {**run_settings, "settings_hash": settings_hash(run_settings)})
+    common = {"config": dataclasses.asdict(cfg), "out": str(out)}
+
+    def fit_threads(tasks: int) -> int:
+        if isinstance(threads, str) and threads.strip().lower() == "auto":
+            return max(1, idle // max(1, min(workers, tasks)))
+        return resolve_threads(threads)
+
+    plan_threads = resolve_threads(threads, work="plan")
+
+    # datasets first, in this process: every worker then only loads them
+    for s in seed_list:
+        _dataset(cfg, out, s, "train")
+        _dataset(cfg, out, s, "eval")
+    need = sorted({s for _, s in todo}) if protocol == "finetune" else []
+    need = [s for s in need if not _model_path(out, s, "base").exists()]
+    cell_epochs = cfg.epochs_finetune if protocol == "finetune" else (
+        cfg.epochs_base + cfg.epochs_finetune
+    )  # fmt: skip
+    total = len(need) * cfg.epochs_base + len(todo) * (cell_epochs + 1)
+    bar = tqdm(total=total, desc=f"sweep {env_id}", unit="step", disable=not progress_bar)
+    try:
+        specs = [{**common, "seed": s, "threads": fit_threads(len(need)),
+                  "units": cfg.epochs_base} for s in need]  # fmt: skip
+        bar.set_postfix_str(f"{len(need)} base model(s): epochs")
+        _map("run_base", specs, backend, workers, bar)
+        specs = [
+            {**common, "seed": s, "beta": b, "protocol": protocol, "units": cell_epochs + 1,
+             "threads": fit_threads(len(todo)), "plan_threads": plan_threads}
+            for b, s in todo
+        ]  # fmt: skip
+        bar.set_postfix_str(f"{len(todo)} cell(s): epochs + evaluation")
+        _map("run_cell", specs, backend, workers, bar)
+    finally:
+        bar.close()
+
+    oracle_res = oracle_result(cfg, out, seed_list[0]) if oracle else None
+    rows = [r for r in load_cells(out) if (r["beta"], r["seed"]) in set(cells)]
+    for r in rows:
+        r.pop("settings", None)
+    figures = {}
+    strip = _strip(cfg, out, rows, strip_beta)
+    if strip is not None:
+        figures["prediction strip"] = strip
+    base_s = {}
+    for s in seed_list:
+        meta = _read_json(_base_meta(out, s)) if protocol == "finetune" else None
+        if meta and "train_s" in meta:
+            base_s[s] = meta["train_s"]
+    wall = time.perf_counter() - t0
+    run = {"cells": len(cells), "reused": reused, "wall_s": wall, "base_s": base_s}
+    paths = write_report(
+        rows,
+        out,
+        title=f"{cfg.env_id} ({protocol})",
+        settings=run_settings,
+        oracle=oracle_res,
+        run=run,
+        figures=figures,
+    )
+    if strip is not None:
+        paths["strip"] = strip
+    return {
+        "rows": rows,
+        "summary": summarize(rows),
+        "paths": paths,
+        "config": cfg,
+        "oracle": oracle_res,
+        "reused": reused,
+        "cells": len(cells),
+        "wall_s": wall,
+    }

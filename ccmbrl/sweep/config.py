@@ -1,0 +1,175 @@
+"""Sweep settings: :class:`SweepConfig`, the per-env :data:`PRESETS`, the ``--quick`` and demo
+budgets, and the checks of user input (:func:`make_config`, :func:`parse_betas`).
+
+The presets are also where ``ccmbrl evaluate`` takes an env's scoring settings from (protocol,
+planner and its settings, start count, original-space weights), so the CLI scores as the sweep.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = [
+    "DEMO",
+    "PAPER_BETAS",
+    "PRESETS",
+    "PROTOCOLS",
+    "QUICK",
+    "SweepConfig",
+    "make_config",
+    "parse_betas",
+]
+
+#: Sweep protocols.
+PROTOCOLS = ("finetune", "scratch")
+
+
+#: Paper's pendulum β list.
+PAPER_BETAS = (0.0, 0.0005, 0.005, 0.05, 0.5, 0.7, 0.9, 1.0, 5.0)
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """Budget and settings of one sweep (see :data:`PRESETS`).
+
+    :param env_id: pixel env id
+    :param env_kwargs: ``gym.make`` keyword arguments (pendulum: the paper's ``dt=0.1``)
+    :param model: registered world-model name
+    :param model_kwargs: model constructor arguments
+    :param n_train: training transitions per seed
+    :param n_eval_data: held-out transitions (controllability, linear probe)
+    :param epochs_base: epochs of the β = 0 base model (``finetune``)
+    :param epochs_finetune: epochs of each fine-tuned model
+    :param batch_size: minibatch size
+    :param lr: Adam learning rate
+    :param loss_kwargs: further ``ControllabilityLoss`` arguments
+    :param planner: planner name for :func:`ccmbrl.planning.make_planner`
+    :param planner_kwargs: planner arguments (horizon comes from the protocol)
+    :param eval_protocol: key of :data:`ccmbrl.evaluation.PROTOCOLS`
+    :param n_starts: start states per model
+    :param eval_steps: steps per episode (default: the protocol's)
+    :param state_Q: original-space state weight
+    :param state_R: original-space action weight
+    :param k_max: longest open-loop prediction
+    :param n_pred: trajectories for the prediction error
+    """
+
+    env_id: str
+    env_kwargs: dict = field(default_factory=dict)
+    model: str = "E2C"
+    model_kwargs: dict = field(default_factory=dict)
+    n_train: int = 15_000
+    n_eval_data: int = 2_000
+    epochs_base: int = 20
+    epochs_finetune: int = 10
+    batch_size: int = 256
+    lr: float = 3e-4
+    loss_kwargs: dict = field(default_factory=dict)
+    planner: str = "cem"
+    planner_kwargs: dict = field(default_factory=dict)
+    eval_protocol: str = "pendulum-hanging"
+    n_starts: int = 15
+    eval_steps: int | None = None
+    state_Q: float = 1.0
+    state_R: float = 0.01
+    k_max: int = 20
+    n_pred: int = 32
+
+
+#: Full-budget presets. Pendulum: the paper's dt = 0.1 (``env_kwargs``), planning horizon 10
+#: (1 s ahead), R = 0.01 (appendix), start hanging as the paper's code. Cart-pole: the PCC
+#: protocol (horizon 5, 50 steps; starts within ±π/16, see ``ccmbrl.evaluation``), R = 1
+#: (appendix), batch 64, lr 1e-4.
+PRESETS: dict[str, SweepConfig] = {
+    "ccmbrl/PixelPendulum-v1": SweepConfig(
+        "ccmbrl/PixelPendulum-v1",
+        env_kwargs={"dt": 0.1},
+        # batch 32 / lr 2e-3 instead of the appendix's 256 / 3e-4: E2C sits on the mean image for
+        # ~500 updates before it places the rod, and a 2-core budget cannot pay for 256-batches
+        # (measured: bs 32 leaves that plateau at epoch 4 of 5,000 transitions; bs 256 had not)
+        batch_size=32,
+        lr=2e-3,
+        planner_kwargs={"num_samples": 200, "iterations": 4},
+    ),
+    "ccmbrl/PixelCartPole-v1": SweepConfig(
+        "ccmbrl/PixelCartPole-v1",
+        batch_size=64,
+        lr=1e-4,
+        eval_protocol="cartpole",
+        n_starts=10,
+        state_R=1.0,
+        planner_kwargs={"num_samples": 200, "iterations": 4},
+    ),
+}
+
+
+#: Overrides of ``--quick`` (a 2-β, 1-seed sweep in a few minutes) and of ``ccmbrl demo``.
+QUICK = {
+    "n_train": 3_000,
+    "n_eval_data": 500,
+    "epochs_base": 4,
+    "epochs_finetune": 2,
+    "n_starts": 3,
+    "eval_steps": 60,
+    "n_pred": 8,
+}
+
+
+DEMO = {
+    "n_train": 5_000,
+    "n_eval_data": 1_000,
+    "epochs_base": 8,
+    "epochs_finetune": 3,
+    "n_starts": 5,
+    "eval_steps": 80,
+    "n_pred": 16,
+}
+
+
+def make_config(env_id: str, *, quick: bool = False, **overrides: Any) -> SweepConfig:
+    """The preset of ``env_id`` (or a generic config), with ``--quick`` and explicit overrides.
+
+    :param env_id: pixel env id
+    :param quick: apply :data:`QUICK`
+    :param overrides: any :class:`SweepConfig` field (``None`` values are ignored)
+    :return: the config
+    """
+    cfg = PRESETS.get(env_id) or SweepConfig(env_id)
+    fields = {f.name for f in dataclasses.fields(SweepConfig)}
+    bad = sorted(set(overrides) - fields)
+    if bad:
+        raise ValueError(f"unknown sweep settings {bad}: valid ones are {sorted(fields)}")
+    changes = dict(QUICK) if quick else {}
+    changes.update({k: v for k, v in overrides.items() if v is not None})
+    return dataclasses.replace(cfg, **changes)
+
+
+def parse_betas(text: str | Sequence[float]) -> list[float]:
+    """β values from ``"0,0.5,1"`` (or a sequence), checked: finite, ≥ 0, no duplicates.
+
+    :param text: comma-separated numbers or a sequence
+    :return: the list, in the given order
+    """
+    items = text.split(",") if isinstance(text, str) else list(text)
+    betas = []
+    for item in items:
+        try:
+            b = float(item)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"β value {item!r} is not a number: pass a comma-separated list like 0,0.05,0.5"
+            ) from None
+        if not math.isfinite(b) or b < 0:
+            raise ValueError(
+                f"β value {item!r} must be a finite number ≥ 0 (β = 0 is the baseline)"
+            )
+        betas.append(b)
+    if not betas:
+        raise ValueError("the β list is empty: pass e.g. --betas 0,0.5")
+    if len(set(betas)) != len(betas):
+        raise ValueError(f"the β list {betas} has duplicates: list each β once")
+    return betas
