@@ -20,6 +20,7 @@ nav:
   - Home: index.md
   - Quickstart: quickstart.md
   - Concepts: concepts.md
+  - Architecture: architecture.md
   - User guide:
       - Environments: environments.md
       - Datasets: datasets.md

@@ -118,3 +118,34 @@ def is_controllable(A: torch.Tensor, B: torch.Tensor, tol: float | None = None) 
     n, _ = _check_pair(A, B)
     rank = torch.linalg.matrix_rank(controllability_matrix(A, B).detach(), atol=tol)
     return rank == n
+
+
+def latent_log_det(z: torch.Tensor) -> torch.Tensor:
+    """``ln det Cov(z)`` of a batch of latents ``(N, n)``: the reference scale of
+    :func:`invariant_log_det_gramian`.
+
+    :param z: latents (``N > n``)
+    :return: a scalar
+    """
+    z = torch.as_tensor(z).double()
+    if z.dim() != 2 or z.shape[0] <= z.shape[1]:
+        raise ValueError(f"latents of shape {tuple(z.shape)} must be (N, n) with N > n")
+    return torch.linalg.slogdet(torch.cov(z.T).reshape(z.shape[1], z.shape[1]))[1]
+
+
+def invariant_log_det_gramian(
+    log_det_w: torch.Tensor | float, z: torch.Tensor
+) -> torch.Tensor | float:
+    """``ln det W − ln det Cov(z)``: the Gramian criterion on a footing no reparametrisation of
+    the latent can game.
+
+    Under any invertible linear map of the latent ``z → M z`` the linearisation becomes
+    ``(M A M⁻¹, M B)``, so ``W → M W Mᵀ`` and ``ln det W`` grows by ``2 ln|det M|`` — stretching
+    the latent raises it for free. ``ln det Cov(z)`` grows by exactly the same amount, so their
+    difference is invariant.
+
+    :param log_det_w: ``ln det W`` (e.g. its mean over the latents)
+    :param z: the latents it was measured at ``(N, n)``
+    :return: the invariant value
+    """
+    return log_det_w - latent_log_det(z)

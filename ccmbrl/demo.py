@@ -87,6 +87,20 @@ def _state_dataset(ds: TransitionDataset) -> TransitionDataset:
     )
 
 
+def _controllability(model: Any, ds: TransitionDataset, latent_fn: Any) -> dict[str, float]:
+    """ln det W, ln λ_min W and the reparametrisation-invariant ln det W of a pixel model."""
+    if latent_fn is not None:  # the state rows: their latent is the true state, not learned
+        return {}
+    from ccmbrl import evaluation as ev
+    from ccmbrl.control import invariant_log_det_gramian
+
+    c = ev.model_controllability(model, ds, max_samples=2048)
+    with torch.no_grad():
+        z = model.encode(ds.obs[:2048]).mean
+    c["log_det_W_invariant"] = float(invariant_log_det_gramian(c["log_det_W"], z))
+    return c
+
+
 def _filmstrip(env: gym.Env, states: np.ndarray, out: Path, every: int = 3) -> list[Path]:
     """A PNG strip (every ``every``-th step) and a GIF of a closed-loop run, from its states."""
     from PIL import Image
@@ -111,6 +125,7 @@ def run_demo(
     *,
     progress_bar: bool = True,
     verbose: bool = True,
+    threads: int | str = "auto",
 ) -> dict[str, Any]:
     """Run the main job; see the module docstring.
 
@@ -118,9 +133,12 @@ def run_demo(
     :param config: options (default :class:`DemoConfig`)
     :param progress_bar: show progress bars
     :param verbose: print the table
+    :param threads: torch threads (``"auto"``: :mod:`ccmbrl.threads`' policy for training, and
+        one thread for planning)
     :return: the results (also written to ``out/results.json``)
     """
     from ccmbrl import evaluation as ev
+    from ccmbrl.threads import set_threads
 
     cfg = config or DemoConfig()
     out = Path(out)
@@ -137,8 +155,9 @@ def run_demo(
     ds = collect(env, cfg.n_train, seed=cfg.seed, progress_bar=progress_bar)
     held_out = collect(env, min(2000, cfg.n_train), seed=cfg.seed + 1)
 
+    set_threads(threads, work="fit")
     torch.manual_seed(cfg.seed)
-    pixel = FrameAE.for_env(env, **FrameAE.task_defaults(task))
+    pixel = FrameAE.for_env(env)
     t = time.perf_counter()
     train_model(pixel, ds, seed=cfg.seed, epochs=cfg.epochs, dynamics_epochs=cfg.dynamics_epochs,
                 progress_bar=progress_bar, tensorboard_log=tb, tb_log_name="FrameAE",
@@ -157,6 +176,7 @@ def run_demo(
                 tensorboard_log=tb, tb_log_name="MLP_state")  # fmt: skip
     state_s = time.perf_counter() - t
 
+    set_threads(threads, work="plan")
     oracle = StateOracle(env=env)
     starts = protocol.start_states(cfg.seed, cfg.n_starts)
     limit = float(np.mean(swingup_limit(oracle, starts, cfg.steps, protocol.goal_radius)))
@@ -180,7 +200,8 @@ def run_demo(
         frac = tig / limit if limit else float("nan")
         results.append(dict(model=name, time_in_goal=tig, fraction_of_limit=frac,
                             time_in_goal_per_start=res["time_in_goal_per_start"],
-                            ret=res["return"], ms_per_step=ms, train_s=train_s))  # fmt: skip
+                            ret=res["return"], ms_per_step=ms, train_s=train_s,
+                            **_controllability(model, ds, latent_fn)))  # fmt: skip
         rollouts[name] = (model, latent_fn)
 
     # The filmstrip: the pixel model (β = 0) from the first start, re-encoding real frames.
@@ -193,13 +214,15 @@ def run_demo(
     wall = time.perf_counter() - t0
     lines = [
         f"| model | time in goal (mean ± sd over starts) | of the physical limit {limit:.2f} | "
-        "ms/step | training s |",
-        "|---|---|---|---|---|",
+        "ln det W (invariant) | ms/step | training s |",
+        "|---|---|---|---|---|---|",
     ]
     for r in results:
         sd = float(np.std(r["time_in_goal_per_start"]))
+        gram = (f"{r['log_det_W']:.1f} ({r['log_det_W_invariant']:.1f})" if "log_det_W" in r
+                else "—")  # fmt: skip
         lines.append(f"| {r['model']} | {r['time_in_goal']:.3f} ± {sd:.2f} | "
-                     f"{r['fraction_of_limit']:.0%} | {r['ms_per_step']:.1f} | "
+                     f"{r['fraction_of_limit']:.0%} | {gram} | {r['ms_per_step']:.1f} | "
                      f"{r['train_s']:.0f} |")  # fmt: skip
     summary = "\n".join(
         [

@@ -13,8 +13,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+from ccmbrl import training
 from ccmbrl.models.base import WorldModel
-from ccmbrl.training import fit
 
 __all__ = ["recipe", "train_model"]
 
@@ -61,7 +61,7 @@ def train_model(
     """
     r = recipe(model)
     decoupled = hasattr(model, "fit_dynamics")
-    history = fit(
+    history = training.fit(
         model,
         dataset,
         plugins=() if decoupled else plugins,

@@ -132,3 +132,19 @@ def test_bad_input():
         controllability_matrix(torch.eye(2, dtype=torch.long), torch.ones(2, 1, dtype=torch.long))
     with pytest.raises(ValueError, match="eps"):
         log_det_gramian(torch.eye(2), torch.ones(2, 1), eps=-1.0)
+
+
+def test_invariant_log_det_is_unchanged_by_stretching_the_latent():
+    from ccmbrl.control import invariant_log_det_gramian
+
+    torch.manual_seed(0)
+    A = torch.randn(3, 3, dtype=torch.float64) * 0.5
+    B = torch.randn(3, 1, dtype=torch.float64)
+    z = torch.randn(200, 3, dtype=torch.float64)
+    M = torch.tensor([[3.0, 0.2, 0.0], [0.0, 0.5, 0.1], [0.0, 0.0, 7.0]], dtype=torch.float64)
+    before = log_det_gramian(A, B, eps=0.0)
+    after = log_det_gramian(M @ A @ torch.linalg.inv(M), M @ B, eps=0.0)
+    assert float(after - before) > 1.0  # stretching raises ln det W ...
+    inv0 = invariant_log_det_gramian(before, z)
+    inv1 = invariant_log_det_gramian(after, z @ M.T)
+    torch.testing.assert_close(inv0, inv1)  # ... but not the invariant value

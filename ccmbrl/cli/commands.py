@@ -58,18 +58,15 @@ def _sweep(args: argparse.Namespace, env_id: str, betas: list[float], out: Path,
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """``ccmbrl demo``: β = 0 vs β = 0.5 on the pendulum at a small budget."""
-    from ccmbrl.sweep import DEMO, make_config
+    """``ccmbrl demo``: the main job — the pendulum swung up from pixels, beside the oracle and a
+    state model, β = 0 and β > 0 (:func:`ccmbrl.demo.run_demo`)."""
+    from ccmbrl.demo import DemoConfig, run_demo
 
     out = check_out_dir(args.out)
-    cfg = make_config(DEMO_ENV, **DEMO)
-    if not args.quiet:
-        print(
-            f"ccmbrl demo: {DEMO_ENV} (dt = 0.1), β = 0 vs β = 0.5, fine-tuned from one base model "
-            f"({cfg.n_train} transitions, {cfg.epochs_base}+{cfg.epochs_finetune} epochs), "
-            f"MPC from {cfg.n_starts} hanging starts; results in {out}/"
-        )
-    return _sweep(args, DEMO_ENV, [0.0, 0.5], out, seeds=1, protocol="finetune", config=cfg)
+    cfg = DemoConfig.quick() if args.quick else DemoConfig()
+    cfg.seed, cfg.beta = args.seed, args.beta
+    run_demo(out, cfg, progress_bar=not args.quiet, verbose=not args.quiet, threads=args.threads)
+    return 0
 
 
 def cmd_collect(args: argparse.Namespace) -> int:

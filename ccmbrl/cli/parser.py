@@ -153,12 +153,15 @@ def build_parser() -> argparse.ArgumentParser:
             help="gym.make argument, repeatable (default: the sweep preset, e.g. dt=0.1)",
         )
 
-    sp = add("demo", cmd_demo, "quick pendulum study: β = 0 vs β = 0.5 (a few minutes on 2 cores)")
-    sp.add_argument("--out", default="demo_out", help="output folder")
-    sp.add_argument("--workers", type=int, default=None, help="parallel workers (default: CPUs)")
-    sp.add_argument(
-        "--fresh", action="store_true", help="recompute cached results of other settings"
+    sp = add(
+        "demo",
+        cmd_demo,
+        "the main job: swing the pendulum up from pixels, next to the oracle (~10 min on 2 cores)",
     )
+    sp.add_argument("--out", default="demo_out", help="output folder")
+    sp.add_argument("--seed", type=int, default=0, help="seed of data, models and planner")
+    sp.add_argument("--beta", type=float, default=0.05, help="β of the regularised row")
+    sp.add_argument("--quick", action="store_true", help="a seconds-long smoke run")
 
     sp = add("collect", cmd_collect, "collect a transition dataset from a pixel env")
     env_args(sp)

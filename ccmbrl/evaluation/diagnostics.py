@@ -21,7 +21,7 @@ from ccmbrl.control import log_det_gramian, log_min_eig_gramian
 from ccmbrl.envs import base_env_id, reset_to_state
 from ccmbrl.evaluation.controllers import RandomController, ZeroController
 from ccmbrl.models.base import WorldModel, to_model_action
-from ccmbrl.tasks import TASKS
+from ccmbrl.probes import state_features  # one home: the probes' features
 
 __all__ = [
     "LinearProbe",
@@ -72,25 +72,6 @@ def model_controllability(
         "log_det_W": float(log_det_gramian(A, B, eps=1e-30).mean()),
         "log_min_eig_W": float(log_min_eig_gramian(A, B, eps=1e-30).mean()),
     }
-
-
-def state_features(states: np.ndarray, base_id: str | None) -> np.ndarray:
-    """True states with each angle replaced by (cos θ, sin θ), so a linear probe can fit them.
-
-    :param states: ``(..., d)``
-    :param base_id: base env id (selects the task's angle indices, :mod:`ccmbrl.tasks`)
-    :return: ``(..., d + #angles)``
-    """
-    states = np.asarray(states, dtype=np.float64)
-    task = TASKS.get(base_id or "")  # an env without a task has no known angles
-    angles = task.angle_indices if task is not None else ()
-    cols = []
-    for i in range(states.shape[-1]):
-        if i in angles:
-            cols += [np.cos(states[..., i]), np.sin(states[..., i])]
-        else:
-            cols.append(states[..., i])
-    return np.stack(cols, -1)
 
 
 @dataclass

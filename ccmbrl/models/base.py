@@ -54,6 +54,16 @@ def model_class(name: str) -> type[WorldModel]:
     return MODELS[name]
 
 
+def _base_id(env: gym.Env) -> str | None:
+    """The base env id under a pixel env, or ``None``."""
+    try:
+        from ccmbrl.envs import base_env_id
+
+        return base_env_id(env)
+    except (TypeError, ValueError):
+        return None
+
+
 def _checkpoint_path(path: str | os.PathLike) -> Path:
     path = Path(path)
     return path if path.suffix else path.with_suffix(".pt")
@@ -400,7 +410,8 @@ class WorldModel(nn.Module):
         The architecture preset follows from the observation size (see the model's docs).
 
         :param env: a registered Gymnasium id or an env (or vector env) with pixel observations
-        :param kwargs: further constructor arguments
+        :param kwargs: further constructor arguments (over the env task's
+            :meth:`task_defaults`)
         :return: the model
         """
         if isinstance(env, str):
@@ -408,7 +419,7 @@ class WorldModel(nn.Module):
 
             made = gym.make(env)
             try:
-                return cls.for_spaces(made.observation_space, made.action_space, **kwargs)
+                return cls.for_env(made, **kwargs)
             finally:
                 made.close()
         obs_space = getattr(env, "single_observation_space", None) or getattr(
@@ -419,6 +430,12 @@ class WorldModel(nn.Module):
             raise TypeError(
                 f"env={env!r} is neither an env id nor an env with observation/action spaces"
             )
+        if isinstance(env, gym.Env):  # the task's facts first, the caller's arguments win
+            from ccmbrl.tasks import TASKS
+
+            spec = env.unwrapped.spec
+            task = TASKS.get(_base_id(env) or (spec.id if spec is not None else ""))
+            kwargs = {**cls.task_defaults(task), **kwargs}
         return cls.for_spaces(obs_space, act_space, **kwargs)
 
     # -- persistence ---------------------------------------------------------------------------

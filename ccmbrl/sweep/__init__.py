@@ -18,14 +18,9 @@ differ, or recomputed with ``fresh=True`` (``--fresh``). ``results.csv``, ``summ
 the run at the end; every cell keeps its own wall time. Backends: a local process pool (default)
 or Ray Tune (``pip install 'ccmbrl[ray]'``).
 
-Folder layout (owned by this module)::
-
-    OUT/config.json            the run's settings and their hash
-    OUT/cells/beta<β>_seed<s>.json   one result row, with its settings and wall times
-    OUT/data/{train,eval}_seed<s>/   datasets (+ .settings.json beside them)
-    OUT/models/seed<s>/base.pt, beta<β>.pt   models (+ base.json: the base model's settings)
-    OUT/runs/<name>/           TensorBoard runs (SB3 logger; train/* and eval/* on one step axis)
-    OUT/oracle.json            the StateOracle reference, with its settings
+Split by job: :mod:`~ccmbrl.sweep.config` (settings, presets), :mod:`~ccmbrl.sweep.layout`
+(the folder layout, which this package owns, and its settings cache), :mod:`~ccmbrl.sweep.cells`
+(the work of one cell) and :mod:`~ccmbrl.sweep.backends` (inline, process pool, Ray).
 """
 
 from __future__ import annotations
