@@ -32,6 +32,7 @@ nav:
       - Comparison with SB3: comparison.md
       - Custom envs and models: custom-envs.md
       - Reliability and security: reliability.md
+  - Why models fail to control: why-control.md
   - Results: results.md
   - API reference: api.md
   - Contributing:

@@ -76,10 +76,14 @@ def evaluate_row(name, model, env, protocol, steps, n_starts, *, latent_fn=None,
     task = get_task(protocol.base_id)
     horizon = task.default_horizon(task.env_dt(env))
     planner = make_planner(DEFAULT_PLANNER, horizon=horizon, seed=0)
-    cost = RewardObjective(model) if cost is None else cost
     t = time.perf_counter()
-    res = ev.evaluate_control(model, env, planner, protocol, latent_fn=latent_fn, cost=cost,
-                              steps=steps, n_starts=n_starts)  # fmt: skip
+    if isinstance(model, StateOracle):  # built where every entry point builds it
+        ctrl = ev.oracle_controller(env, protocol, planner, objective="return", oracle=model)
+        res = ev.evaluate_controller(ctrl, env, protocol, steps=steps, n_starts=n_starts)
+    else:
+        cost = RewardObjective(model) if cost is None else cost
+        res = ev.evaluate_control(model, env, planner, protocol, latent_fn=latent_fn, cost=cost,
+                                  steps=steps, n_starts=n_starts)  # fmt: skip
     res["ms_per_step"] = 1000 * (time.perf_counter() - t) / (steps * n_starts)
     res["horizon"] = horizon
     return res
@@ -90,9 +94,7 @@ def run_task(env_id, protocol_name, dt, n_data, steps, n_starts, args):
     protocol = ev.get_protocol(protocol_name)
     oracle = StateOracle(env=env)
     rows = {}
-    rows["StateOracle"] = evaluate_row(
-        "oracle", oracle, env, protocol, steps, n_starts, latent_fn=ev.oracle_latent_fn(oracle)
-    )
+    rows["StateOracle"] = evaluate_row("oracle", oracle, env, protocol, steps, n_starts)
     rows["StateOracle"]["train_s"] = 0.0
     ds = collect(env, n_data, seed=args.seed)
 

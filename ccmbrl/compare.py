@@ -1,4 +1,8 @@
-"""Compare MPCAgent with Stable-Baselines3's model-free agents on one pixel env and one budget.
+"""Compare MPCAgent with Stable-Baselines3's model-free agents on one env and one budget.
+
+The env is a pixel env (``ccmbrl/PixelPendulum-v1``: MPC learns an E2C model, SB3 agents use
+``CnnPolicy``) or a plain state env (``Pendulum-v1``: MPC learns an MLP world model with a reward
+head, SB3 agents use ``MlpPolicy``).
 
 Every agent trains for the same number of env steps into one ``tensorboard_log`` root (run folders
 ``MPC_<N>``, ``PPO_<N>``, ``SAC_<N>`` / ``DQN_<N>``, and ``SAC-state_<N>`` / ``DQN-state_<N>``
@@ -36,17 +40,28 @@ ALGOS = ("MPC", "PPO", "SAC", "DQN", "PPO-state", "SAC-state", "DQN-state")
 _SB3 = {"PPO": PPO, "SAC": SAC, "DQN": DQN}
 
 
-def default_algos(env_id: str) -> tuple[str, ...]:
-    """The default line-up for an env: MPC, PPO, SAC (DQN for Discrete actions) and a state agent.
+def _is_pixel_env(env: gym.Env) -> bool:
+    """Whether ``env`` is a ccmbrl pixel env (its base env id differs from its own id)."""
+    own = env.spec.id if env.spec is not None else None
+    return base_env_id(env) != own or is_image_space(env.observation_space)
 
-    :param env_id: a pixel env id, e.g. ``"ccmbrl/PixelPendulum-v1"``
+
+def default_algos(env_id: str) -> tuple[str, ...]:
+    """The default line-up for an env: MPC, PPO, SAC (DQN for Discrete actions), plus a state agent
+    on pixel envs.
+
+    :param env_id: a pixel env id, e.g. ``"ccmbrl/PixelPendulum-v1"``, or a state env id, e.g.
+        ``"Pendulum-v1"``
     :return: algorithm names
     """
     env = gym.make(env_id)
     try:
         discrete = isinstance(env.action_space, gym.spaces.Discrete)
+        pixel = _is_pixel_env(env)
     finally:
         env.close()
+    if not pixel:
+        return ("MPC", "PPO", "DQN") if discrete else ("MPC", "PPO", "SAC")
     return ("MPC", "PPO", "DQN", "DQN-state") if discrete else ("MPC", "PPO", "SAC", "SAC-state")
 
 
@@ -54,10 +69,12 @@ def default_algos(env_id: str) -> tuple[str, ...]:
 class ComparisonResult:
     """Evaluation returns of every agent of one comparison.
 
-    :param env_id: the pixel env
-    :param total_timesteps: env steps each agent trained for
+    :param env_id: the env (pixel or state)
+    :param total_timesteps: env steps each agent trained for (unless a row's ``timesteps`` says
+        otherwise)
     :param rows: one dict per agent: ``algo``, ``observations`` (``"pixels"``/``"state"``),
-        ``mean_return``, ``std_return``, ``n_eval_episodes``, ``train_seconds``, ``run_dir``
+        ``timesteps``, ``mean_return``, ``std_return``, ``n_eval_episodes``, ``train_seconds``,
+        ``eval_seconds``, ``run_dir``
     :param tensorboard_log: the shared log root (``None``: none written)
     """
 
@@ -71,14 +88,18 @@ class ComparisonResult:
         lines = [
             f"{self.env_id}, {self.total_timesteps} env steps per agent",
             "",
-            "| agent | observations | eval return (mean ± std) | episodes | train time (s) |",
-            "|---|---|---|---|---|",
+            "| agent | observations | env steps | eval return (mean ± std) | episodes "
+            "| train time (s) | eval time (s) |",
+            "|---|---|---|---|---|---|---|",
         ]
         for r in self.rows:
             ret = f"{r['mean_return']:.1f} ± {r['std_return']:.1f}"
+            steps = r.get("timesteps", self.total_timesteps)
+            eval_s = r.get("eval_seconds")
+            eval_txt = "" if eval_s is None else f"{eval_s:.0f}"
             lines.append(
-                f"| {r['algo']} | {r['observations']} | {ret} | {r['n_eval_episodes']} "
-                f"| {r['train_seconds']:.0f} |"
+                f"| {r['algo']} | {r['observations']} | {steps} | {ret} | {r['n_eval_episodes']} "
+                f"| {r['train_seconds']:.0f} | {eval_txt} |"
             )
         return "\n".join(lines)
 
@@ -117,18 +138,22 @@ def _ppo_sizes(total_timesteps: int) -> dict[str, int]:
     return {"n_steps": n_steps, "batch_size": _largest_divisor(n_steps, 64)}
 
 
-def _sb3_defaults(name: str, total_timesteps: int) -> dict[str, Any]:
+def _sb3_defaults(name: str, total_timesteps: int, pixel: bool = True) -> dict[str, Any]:
     if name == "PPO":
         return _ppo_sizes(total_timesteps)
+    if not pixel:
+        return {}  # state vectors: SB3's defaults (its 1e6-transition buffer is small here)
     # an image replay buffer of SB3's default 1e6 transitions would need many GB of RAM
     return {"buffer_size": int(min(100_000, max(1_000, total_timesteps)))}
 
 
-def _mpc_defaults(total_timesteps: int) -> dict[str, Any]:
-    learning_starts = int(min(1_000, total_timesteps // 2))
+def _mpc_defaults(total_timesteps: int, pixel: bool = True) -> dict[str, Any]:
+    # pixel envs: E2C refits up to every 1,000 steps; state envs: MPCAgent's own 400 / 200
+    cap_starts, cap_freq = (1_000, 1_000) if pixel else (400, 200)
+    learning_starts = int(min(cap_starts, total_timesteps // 2))
     return {
         "learning_starts": learning_starts,
-        "train_freq": int(max(1, min(1_000, (total_timesteps - learning_starts) // 2 or 1))),
+        "train_freq": int(max(1, min(cap_freq, (total_timesteps - learning_starts) // 2 or 1))),
     }
 
 
@@ -144,13 +169,14 @@ def _make_agent(
     mpc_kwargs: dict[str, Any],
     sb3_kwargs: dict[str, dict[str, Any]],
     env_kwargs: dict[str, Any] | None,
+    pixel: bool = True,
 ) -> tuple[BaseAlgorithm, Any]:
     """Build one agent with its training env; returns ``(agent, vec_env)``."""
     if algo == "MPC":
         env = make_vec_env(env_id, n_envs=1, seed=seed, env_kwargs=env_kwargs)
-        kwargs = {**_mpc_defaults(total_timesteps), **mpc_kwargs}
+        kwargs = {**_mpc_defaults(total_timesteps, pixel), **mpc_kwargs}
         return MPCAgent(
-            "E2C",
+            "E2C" if pixel else "MLP",
             env,
             tensorboard_log=tensorboard_log,
             verbose=verbose,
@@ -163,7 +189,7 @@ def _make_agent(
     env = make_vec_env(
         state_env_id if on_state else env_id, n_envs=1, seed=seed, env_kwargs=env_kwargs
     )
-    if on_state:
+    if on_state or not pixel:
         policy, policy_kwargs = "MlpPolicy", None
     else:
         if not is_image_space(env.observation_space):
@@ -178,7 +204,7 @@ def _make_agent(
                 "pixel env with a larger size"
             )
         policy, policy_kwargs = "CnnPolicy", {"normalize_images": True}
-    kwargs = {**_sb3_defaults(name, total_timesteps), **sb3_kwargs.get(algo, {})}
+    kwargs = {**_sb3_defaults(name, total_timesteps, pixel), **sb3_kwargs.get(algo, {})}
     if policy_kwargs is not None:
         kwargs["policy_kwargs"] = {**policy_kwargs, **kwargs.get("policy_kwargs", {})}
     agent = _SB3[name](
@@ -198,6 +224,7 @@ def compare(
     total_timesteps: int = 20_000,
     *,
     algos: Sequence[str] | None = None,
+    algo_timesteps: dict[str, int] | None = None,
     tensorboard_log: str | None = "runs",
     seed: int = 0,
     n_eval_episodes: int = 5,
@@ -211,10 +238,16 @@ def compare(
 ) -> ComparisonResult:
     """Train MPCAgent and SB3 agents for the same env-step budget and evaluate them.
 
-    :param env_id: a pixel env id (``ccmbrl/PixelPendulum-v1``, ``ccmbrl/PixelCartPole-v1``, …)
+    :param env_id: a pixel env id (``ccmbrl/PixelPendulum-v1``, ``ccmbrl/PixelCartPole-v1``, …):
+        MPC learns E2C and SB3 agents use ``CnnPolicy``; or a state env id (``Pendulum-v1``,
+        ``CartPole-v1``, …): MPC learns an MLP world model with a reward head and SB3 agents use
+        ``MlpPolicy`` with SB3's defaults (PPO's rollout sizes excepted, see below)
     :param total_timesteps: env steps each agent trains for
     :param algos: names from :data:`ALGOS`; ``None``: :func:`default_algos` (MPC, PPO, SAC or DQN,
-        and SAC/DQN on the true state as the reference line)
+        and on pixel envs SAC/DQN on the true state as the reference line). ``*-state`` names
+        are for pixel envs only.
+    :param algo_timesteps: per-agent budgets overriding ``total_timesteps``, e.g.
+        ``{"MPC": 3_000}`` to compare at unequal step counts (each row records its own)
     :param tensorboard_log: shared log root; each agent writes ``<root>/<algo>_<N>``
     :param seed: seed of every agent and of the evaluation start states
     :param n_eval_episodes: evaluation episodes per agent (deterministic actions)
@@ -237,12 +270,18 @@ def compare(
     try:
         state_env_id = base_env_id(probe)
         discrete = isinstance(probe.action_space, gym.spaces.Discrete)
+        pixel = _is_pixel_env(probe)
     finally:
         probe.close()
     algos = tuple(default_algos(env_id) if algos is None else algos)
     for algo in algos:
         if algo not in ALGOS:
             raise ValueError(f"unknown algo {algo!r}: choose from {ALGOS}")
+        if algo.endswith("-state") and not pixel:
+            raise ValueError(
+                f"{algo} is the true-state reference of a pixel env, but {env_id} is already a "
+                f"state env: use {algo.partition('-')[0]}"
+            )
         if algo.startswith("SAC") and discrete:
             raise ValueError(
                 f"{algo} needs continuous actions but {env_id} has Discrete ones: use DQN"
@@ -254,13 +293,21 @@ def compare(
     if unknown:
         raise ValueError(f"sb3_kwargs has unknown algos {sorted(unknown)}: use names from {ALGOS}")
 
+    algo_timesteps = dict(algo_timesteps or {})
+    for algo, steps in algo_timesteps.items():
+        if algo not in algos:
+            raise ValueError(f"algo_timesteps names {algo!r}, which is not in algos={algos}")
+        if not isinstance(steps, (int, np.integer)) or steps < 2:
+            raise ValueError(f"algo_timesteps[{algo!r}]={steps!r} must be an integer >= 2")
+
     result = ComparisonResult(env_id, int(total_timesteps), tensorboard_log=tensorboard_log)
     for algo in algos:
+        steps = int(algo_timesteps.get(algo, total_timesteps))
         agent, env = _make_agent(
             algo,
             env_id,
             state_env_id,
-            int(total_timesteps),
+            steps,
             seed,
             tensorboard_log,
             verbose,
@@ -268,11 +315,12 @@ def compare(
             dict(mpc_kwargs or {}),
             sb3_kwargs,
             env_kwargs,
+            pixel,
         )
         start = time.perf_counter()
         # log_interval=1: every agent logs at every episode end (or PPO rollout), so curves overlay
         agent.learn(
-            total_timesteps=int(total_timesteps),
+            total_timesteps=steps,
             log_interval=1,
             tb_log_name=algo,
             progress_bar=progress_bar,
@@ -283,6 +331,7 @@ def compare(
             state_env_id if on_state else env_id, n_envs=1, env_kwargs=env_kwargs
         )
         eval_env.seed(seed + 10_000)  # the same start states for every agent
+        start = time.perf_counter()
         returns, _ = evaluate_policy(
             agent,
             eval_env,
@@ -290,14 +339,17 @@ def compare(
             deterministic=True,
             return_episode_rewards=True,
         )
+        eval_seconds = time.perf_counter() - start
         result.rows.append(
             {
                 "algo": algo,
-                "observations": "state" if on_state else "pixels",
+                "observations": "state" if on_state or not pixel else "pixels",
+                "timesteps": int(agent.num_timesteps),
                 "mean_return": float(np.mean(returns)),
                 "std_return": float(np.std(returns)),
                 "n_eval_episodes": int(n_eval_episodes),
                 "train_seconds": float(train_seconds),
+                "eval_seconds": float(eval_seconds),
                 "run_dir": agent.logger.get_dir() if tensorboard_log is not None else None,
             }
         )

@@ -56,7 +56,7 @@ class DemoConfig:
     env_id: str = "ccmbrl/PixelPendulum-v1"
     dt: float = 0.1
     n_train: int = 15_000
-    beta: float = 0.05
+    beta: float = 1e-4
     n_starts: int = 10
     steps: int = 50
     planner: str = "icem"
@@ -191,10 +191,13 @@ def run_demo(
     for name, model, latent_fn, train_s in rows:
         planner = make_planner(cfg.planner, horizon=task.default_horizon(cfg.dt), seed=cfg.seed)
         t = time.perf_counter()
-        res = ev.evaluate_control(model, env, planner, protocol, latent_fn=latent_fn,
-                                  cost=RewardObjective(model), n_starts=cfg.n_starts,
-                                  steps=cfg.steps, seed=cfg.seed,
-                                  progress_bar=progress_bar)  # fmt: skip
+        kw = dict(n_starts=cfg.n_starts, steps=cfg.steps, seed=cfg.seed, progress_bar=progress_bar)
+        if model is oracle:  # built where every entry point builds it
+            ctrl = ev.oracle_controller(env, protocol, planner, objective="return", oracle=oracle)
+            res = ev.evaluate_controller(ctrl, env, protocol, **kw)
+        else:
+            res = ev.evaluate_control(model, env, planner, protocol, latent_fn=latent_fn,
+                                      cost=RewardObjective(model), **kw)  # fmt: skip
         ms = 1000 * (time.perf_counter() - t) / (cfg.n_starts * cfg.steps)
         tig = res["time_in_goal"]
         frac = tig / limit if limit else float("nan")

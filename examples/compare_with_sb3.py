@@ -1,6 +1,7 @@
-"""Train MPCAgent, PPO, SAC (DQN on cart-pole) and a state-based SB3 agent for one budget; compare.
+"""Train MPCAgent, PPO, SAC (DQN on cart-pole) (+ a state-based SB3 agent on pixels); compare.
 
     python examples/compare_with_sb3.py --timesteps 20000
+    python examples/compare_with_sb3.py --env Pendulum-v1 --timesteps 6000 --algo-timesteps MPC=3000
     tensorboard --logdir runs      # the rollout/ep_rew_mean curves of every agent, overlaid
 
 Prints a markdown table of evaluation returns (mean ± std over episodes) and, with ``--figure``,
@@ -20,9 +21,20 @@ from ccmbrl.compare import ALGOS, compare, plot_runs
 def main() -> None:
     """Parse the command line and run :func:`ccmbrl.compare.compare`."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="ccmbrl/PixelPendulum-v1", help="pixel env id")
+    parser.add_argument(
+        "--env",
+        default="ccmbrl/PixelPendulum-v1",
+        help="pixel env id, or a state env id (e.g. Pendulum-v1: MPC with an MLP model, MlpPolicy)",
+    )
     parser.add_argument("--timesteps", type=int, default=20_000, help="env steps per agent")
     parser.add_argument("--algos", nargs="+", choices=ALGOS, default=None, help="default: per env")
+    parser.add_argument(
+        "--algo-timesteps",
+        nargs="+",
+        default=[],
+        metavar="ALGO=STEPS",
+        help="per-agent budgets overriding --timesteps, e.g. MPC=3000",
+    )
     parser.add_argument("--log", default="runs", help="TensorBoard root shared by every agent")
     parser.add_argument("--eval-episodes", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
@@ -38,6 +50,12 @@ def main() -> None:
     args = parser.parse_args()
 
     torch.set_num_threads(args.threads)
+    algo_timesteps = {}
+    for item in args.algo_timesteps:
+        name, sep, steps = item.partition("=")
+        if not sep or not steps.isdigit():
+            parser.error(f"--algo-timesteps {item!r}: expected ALGO=STEPS, e.g. MPC=3000")
+        algo_timesteps[name] = int(steps)
     planner_kwargs = {}
     if args.planner_samples is not None:
         planner_kwargs["num_samples"] = args.planner_samples
@@ -48,6 +66,7 @@ def main() -> None:
         args.env,
         args.timesteps,
         algos=args.algos,
+        algo_timesteps=algo_timesteps or None,
         tensorboard_log=args.log,
         seed=args.seed,
         n_eval_episodes=args.eval_episodes,

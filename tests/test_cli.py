@@ -223,22 +223,19 @@ def test_threads_flag(capsys):
     assert code == 0 and torch.get_num_threads() == 2  # (conftest sets 1 again after the test)
 
 
-def test_demo_says_what_it_reused_and_gives_intervals(capsys, tmp_path, monkeypatch):
-    import ccmbrl.sweep as sweep
+def test_demo_hands_its_flags_to_run_demo(capsys, tmp_path, monkeypatch):
+    import ccmbrl.demo as demo
 
-    tiny = dict(n_train=64, n_eval_data=32, epochs_base=1, epochs_finetune=1, batch_size=32,
-                n_starts=3, eval_steps=3, n_pred=2, k_max=3)  # fmt: skip
-    monkeypatch.setattr(sweep, "DEMO", tiny)
-    argv = ["demo", "--out", str(tmp_path / "d"), "--workers", "1", "-q"]
-    code, out, err = run(capsys, *argv)
+    seen = {}
+
+    def fake_run_demo(out, cfg, **kwargs):
+        seen.update(out=out, cfg=cfg, **kwargs)
+        return {}
+
+    monkeypatch.setattr(demo, "run_demo", fake_run_demo)
+    argv = ["demo", "--out", str(tmp_path / "d"), "--quick", "--seed", "3", "--beta", "0.5", "-q"]
+    code, _, err = run(capsys, *argv)
     assert code == 0, err
-    assert "0 of 2 cells reused, 2 to compute" in out and "wall time" in out
-    row = next(line for line in out.splitlines() if line.startswith("| 0.5 |"))
-    assert row.count("[") >= 3  # MPC cost, Δ cost % and P(improvement) come with intervals
-    code, out, err = run(capsys, *argv)
-    assert code == 0 and "2 of 2 cells reused, 0 to compute" in out
-    monkeypatch.setattr(sweep, "DEMO", {**tiny, "n_train": 48})
-    code, out, err = run(capsys, *argv)
-    assert code == 2 and "n_train: 64 → 48" in err and "--fresh" in err
-    code, out, err = run(capsys, *argv, "--fresh")
-    assert code == 0 and "0 of 2 cells reused" in out
+    cfg = seen["cfg"]
+    assert (cfg.seed, cfg.beta) == (3, 0.5) and cfg.n_train == demo.DemoConfig.quick().n_train
+    assert seen["out"] == tmp_path / "d" and seen["progress_bar"] is False

@@ -53,10 +53,61 @@ def test_compare_pendulum_tiny(tmp_path) -> None:
     assert (tmp_path / "curves.png").stat().st_size > 1000
 
 
+def test_compare_state_env_tiny(tmp_path) -> None:
+    """A plain state env: MPC learns an MLP model, SB3 agents use MlpPolicy, per-agent budgets."""
+    root = tmp_path / "runs"
+    result = compare(
+        "Pendulum-v1",
+        48,
+        algos=("MPC", "PPO", "SAC"),
+        algo_timesteps={"MPC": 32},
+        tensorboard_log=str(root),
+        n_eval_episodes=2,
+        mpc_kwargs=TINY_MPC,
+        sb3_kwargs={"SAC": dict(learning_starts=40, batch_size=8)},
+        env_kwargs=dict(max_episode_steps=16),
+        device="cpu",
+        print_table=False,
+    )
+    assert [r["algo"] for r in result.rows] == ["MPC", "PPO", "SAC"]
+    assert [r["observations"] for r in result.rows] == ["state"] * 3
+    assert [r["timesteps"] for r in result.rows] == [32, 48, 48]
+    mpc = result.rows[0]
+    for row in result.rows:
+        assert -16 * 16.3 <= row["mean_return"] <= 0.0
+        assert row["train_seconds"] > 0.0 and row["eval_seconds"] > 0.0
+    assert sorted(os.listdir(root)) == ["MPC_1", "PPO_1", "SAC_1"]
+    assert mpc["run_dir"].rstrip("/").endswith("MPC_1")
+    table = result.to_markdown()
+    assert "| MPC | state | 32 |" in table and "| SAC | state | 48 |" in table
+    assert set(plot_runs(root, tmp_path / "curves.png")) == {"MPC_1", "PPO_1", "SAC_1"}
+
+
+def test_compare_state_env_uses_mlp(tmp_path) -> None:
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    from ccmbrl.compare import _make_agent
+
+    agent, env = _make_agent(
+        "PPO", "CartPole-v1", "CartPole-v1", 64, 0, None, 0, "cpu", {}, {}, None, pixel=False
+    )
+    assert isinstance(agent.policy, ActorCriticPolicy)
+    assert type(agent.policy.features_extractor).__name__ == "FlattenExtractor"
+    env.close()
+    mpc, env = _make_agent(
+        "MPC", "CartPole-v1", "CartPole-v1", 1000, 0, None, 0, "cpu", {}, {}, None, pixel=False
+    )
+    assert type(mpc.world_model).__name__ == "MLP"
+    assert (mpc.learning_starts, mpc.train_freq) == (400, 200)  # MPCAgent's own defaults
+    env.close()
+
+
 def test_default_algos() -> None:
     assert default_algos(PENDULUM) == ("MPC", "PPO", "SAC", "SAC-state")
     assert default_algos("ccmbrl/PixelCartPole-v1") == ("MPC", "PPO", "DQN", "DQN-state")
     assert set(default_algos(PENDULUM)) <= set(ALGOS)
+    assert default_algos("Pendulum-v1") == ("MPC", "PPO", "SAC")
+    assert default_algos("CartPole-v1") == ("MPC", "PPO", "DQN")
 
 
 def test_compare_bad_input(tmp_path) -> None:
@@ -68,5 +119,9 @@ def test_compare_bad_input(tmp_path) -> None:
         compare(PENDULUM, 10, algos=("DQN",), tensorboard_log=None)
     with pytest.raises(ValueError, match="total_timesteps"):
         compare(PENDULUM, 0)
+    with pytest.raises(ValueError, match="already a state env: use SAC"):
+        compare("Pendulum-v1", 10, algos=("SAC-state",), tensorboard_log=None)
+    with pytest.raises(ValueError, match="algo_timesteps names 'SAC'"):
+        compare("Pendulum-v1", 10, algos=("PPO",), algo_timesteps={"SAC": 5}, tensorboard_log=None)
     with pytest.raises(ValueError, match="is not a folder"):
         plot_runs(tmp_path / "missing", tmp_path / "x.png")

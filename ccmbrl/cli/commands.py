@@ -64,7 +64,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     out = check_out_dir(args.out)
     cfg = DemoConfig.quick() if args.quick else DemoConfig()
-    cfg.seed, cfg.beta = args.seed, args.beta
+    if args.seed is not None:
+        cfg.seed = args.seed
+    if args.beta is not None:
+        cfg.beta = args.beta
     run_demo(out, cfg, progress_bar=not args.quiet, verbose=not args.quiet, threads=args.threads)
     return 0
 

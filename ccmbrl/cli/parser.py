@@ -159,8 +159,12 @@ def build_parser() -> argparse.ArgumentParser:
         "the main job: swing the pendulum up from pixels, next to the oracle (~10 min on 2 cores)",
     )
     sp.add_argument("--out", default="demo_out", help="output folder")
-    sp.add_argument("--seed", type=int, default=0, help="seed of data, models and planner")
-    sp.add_argument("--beta", type=float, default=0.05, help="β of the regularised row")
+    sp.add_argument(
+        "--seed", type=int, default=None, help="seed of data, models and planner (default 0)"
+    )
+    sp.add_argument(
+        "--beta", type=float, default=None, help="β of the regularised row (default 1e-4)"
+    )
     sp.add_argument("--quick", action="store_true", help="a seconds-long smoke run")
 
     sp = add("collect", cmd_collect, "collect a transition dataset from a pixel env")

@@ -38,7 +38,6 @@ from ccmbrl.report import summarize, write_json, write_report
 from ccmbrl.sweep.backends import _map
 from ccmbrl.sweep.cells import _dataset, _strip, control_scores, oracle_result, run_base, run_cell
 from ccmbrl.sweep.config import (
-    DEMO,
     PAPER_BETAS,
     PRESETS,
     PROTOCOLS,
@@ -61,7 +60,6 @@ from ccmbrl.sweep.layout import (
 )
 
 __all__ = [
-    "DEMO",
     "PAPER_BETAS",
     "PRESETS",
     "PROTOCOLS",

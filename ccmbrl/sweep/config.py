@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 __all__ = [
-    "DEMO",
     "PAPER_BETAS",
     "PRESETS",
     "PROTOCOLS",
@@ -116,17 +115,6 @@ QUICK = {
     "n_starts": 3,
     "eval_steps": 60,
     "n_pred": 8,
-}
-
-
-DEMO = {
-    "n_train": 5_000,
-    "n_eval_data": 1_000,
-    "epochs_base": 8,
-    "epochs_finetune": 3,
-    "n_starts": 5,
-    "eval_steps": 80,
-    "n_pred": 16,
 }
 
 
