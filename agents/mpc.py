@@ -379,10 +379,9 @@ class MPCAgent(BaseAlgorithm):
     def _check_planner(self) -> None:
         """Plan once from the goal latent so an unsupported action space fails here, clearly."""
         z = self.policy.goal_latent.unsqueeze(0)
+        cost = self.policy.cost  # outside the try: a bad cost_Q / cost_R is the cost's error
         try:
-            self.policy.planner.plan(
-                self.policy.world_model, z, self.policy.cost, self.action_space
-            )
+            self.policy.planner.plan(self.policy.world_model, z, cost, self.action_space)
         except (TypeError, ValueError, NotImplementedError) as err:
             raise TypeError(
                 f"planner {self.planner!r} cannot plan for the action space {self.action_space}: "

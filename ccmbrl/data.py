@@ -734,6 +734,14 @@ def _collect_rollout(
     )
 
 
+def _env_dt(env: gym.Env) -> float | None:
+    """The env's time step from its task (``None`` for envs without one)."""
+    from ccmbrl.tasks import TASKS
+
+    task = TASKS.get(find_pixel_wrapper(env).base_env_id or "")
+    return None if task is None else task.env_dt(env)
+
+
 def collect(
     env: str | gym.Env,
     n: int,
@@ -793,6 +801,7 @@ def collect(
         "frames": pixel.frames,
         "size": list(pixel.size),
         "env_kwargs": env_kwargs or {},
+        "dt": _env_dt(env),
     }
     tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
     return TransitionDataset.from_tensors(

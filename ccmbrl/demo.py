@@ -25,11 +25,11 @@ import torch
 
 from ccmbrl._atomic import atomic_path, atomic_write_text
 from ccmbrl.data import TransitionDataset, collect
+from ccmbrl.evaluation.probes import ProbeCallback
 from ccmbrl.losses import ControllabilityLoss
 from ccmbrl.models import MLP, FrameAE
 from ccmbrl.oracle import swingup_limit
 from ccmbrl.planning import RewardObjective, StateOracle, make_planner
-from ccmbrl.probes import ProbeCallback
 from ccmbrl.recipes import train_model
 from ccmbrl.tasks import get_task
 
@@ -161,7 +161,7 @@ def run_demo(
     t = time.perf_counter()
     train_model(pixel, ds, seed=cfg.seed, epochs=cfg.epochs, dynamics_epochs=cfg.dynamics_epochs,
                 progress_bar=progress_bar, tensorboard_log=tb, tb_log_name="FrameAE",
-                callback=ProbeCallback(held_out))  # fmt: skip
+                callback=ProbeCallback(held_out, env=env))  # fmt: skip
     pixel_s = time.perf_counter() - t
     pixel_beta = copy.deepcopy(pixel)  # same encoder; only the latent dynamics are refitted
     t = time.perf_counter()

@@ -147,7 +147,8 @@ def _data_spec(dataset: Any) -> dict[str, Any] | None:
         space_json = None if space is None else space_to_json(space)
     except TypeError:
         space_json = None
-    return {"env_id": env_id, "base_env_id": base, "action_space": space_json}
+    dt = meta.get("dt") if isinstance(meta, Mapping) else None
+    return {"env_id": env_id, "base_env_id": base, "action_space": space_json, "dt": dt}
 
 
 def _check_compatible(model: WorldModel, spec: dict[str, Any] | None) -> None:
@@ -155,7 +156,11 @@ def _check_compatible(model: WorldModel, spec: dict[str, Any] | None) -> None:
     prev = getattr(model, "trained_on", None)
     if not isinstance(prev, Mapping) or spec is None:
         return
-    for key, what in (("base_env_id", "env"), ("action_space", "action space")):
+    for key, what in (
+        ("base_env_id", "env"),
+        ("action_space", "action space"),
+        ("dt", "time step"),
+    ):
         old, new = prev.get(key), spec.get(key)
         if old is not None and new is not None and old != new:
             raise ValueError(
@@ -272,7 +277,21 @@ def _image_grid(model: WorldModel, batch: Mapping[str, torch.Tensor]) -> np.ndar
         pred[:, -1],
     ]
     grid = torch.cat([torch.cat(list(r), dim=1) for r in rows], dim=0)
-    return (grid.clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy()
+    grid = (grid.clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy()
+    return _label_rows(grid, ["o_t", "recon", "o_t+1", "pred"])
+
+
+def _label_rows(grid: np.ndarray, labels: list[str], margin: int = 44) -> np.ndarray:
+    """The grid with a white left margin naming each of its equal-height rows."""
+    import cv2
+
+    h = grid.shape[0] // len(labels)
+    out = np.full((grid.shape[0], margin + grid.shape[1]), 255, np.uint8)
+    out[:, margin:] = grid
+    for i, label in enumerate(labels):
+        y = i * h + h // 2 + 4
+        cv2.putText(out, label, (2, y), cv2.FONT_HERSHEY_SIMPLEX, 0.33, 0, 1, cv2.LINE_AA)
+    return out
 
 
 def fit(
@@ -326,7 +345,9 @@ def fit(
         after its last finished epoch and reaches the weights the uninterrupted run would have
         (same seed, CPU); the returned history includes the earlier epochs. ``checkpoint``
         defaults to this file
-    :param callback: ``callback(epoch, metrics, model)`` after every epoch; ``False`` stops training
+    :param callback: ``callback(epoch, metrics, model)`` after every epoch; ``False`` stops
+        training. A callback with an ``epoch_metrics(epoch, model) -> dict`` method also has those
+        figures logged and kept in the history (e.g. :class:`ccmbrl.evaluation.ProbeCallback`)
     :param logger: an SB3 ``Logger`` to record into (e.g. the agent's own)
     :param dump_logs: dump the logger after each epoch (default: only when fit made the logger)
     :param max_grad_norm: clip the gradient norm to this positive value (``None``: no clipping)
@@ -471,6 +492,11 @@ def fit(
             metrics["epoch"] = float(epoch)
             metrics["train/n_updates"] = float(n_updates)
             metrics["time/samples_per_s"] = seen / max(elapsed, 1e-9)
+            extra = getattr(callback, "epoch_metrics", None)
+            if extra is not None:  # e.g. latent probes: logged and kept with the epoch's figures
+                model.eval()
+                metrics.update(extra(epoch, model))
+                model.train()
             history.append(metrics)
             if logger is not None:
                 for k, v in metrics.items():

@@ -353,3 +353,10 @@ def test_predict_refuses_torch_tensors_and_empty_batches() -> None:
         agent.predict(torch.as_tensor(obs))
     with pytest.raises(ValueError, match="empty"):
         agent.predict(np.zeros((0, *obs.shape), dtype=obs.dtype))
+
+
+def test_bad_cost_weights_are_reported_as_such() -> None:
+    with pytest.raises(ValueError, match="Q="):
+        _agent(cost_Q=[1.0, float("nan")])
+    with pytest.raises(ValueError, match="R="):
+        _agent(cost_R=-1.0)

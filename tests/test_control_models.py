@@ -248,8 +248,8 @@ def test_frame_ae_bad_arguments():
 
 # -- probes ---------------------------------------------------------------------------------------
 def test_probe_r2_reads_the_state_from_an_oracle_like_latent(pixel_data):
+    from ccmbrl.evaluation.probes import ProbeCallback, probe_r2
     from ccmbrl.planning import StateOracle
-    from ccmbrl.probes import ProbeCallback, probe_r2
 
     env, ds = pixel_data
 
@@ -269,3 +269,38 @@ def test_probe_r2_reads_the_state_from_an_oracle_like_latent(pixel_data):
     assert cb.history[0]["probe/r2_x1"] < 0.9  # an untrained code does not hold the velocity
     with pytest.raises(ValueError, match="every"):
         ProbeCallback(ds, every=0)
+
+
+def test_fit_refuses_data_of_another_time_step():
+    ds = collect("ccmbrl/PixelPendulum-v1", 32, seed=0)  # Gymnasium's dt = 0.05
+    assert ds.meta["dt"] == pytest.approx(0.05)
+    model = FrameAE.for_env(gym.make("ccmbrl/PixelPendulum-v1", dt=0.1), hidden=8)
+    assert model.trained_on["dt"] == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="time step 0.1 but this dataset's time step is 0.05"):
+        fit(model, ds, epochs=1)
+
+
+def test_kstep_errors_of_an_untrained_pixel_model():
+    from ccmbrl.evaluation.probes import kstep_errors
+
+    env = gym.make("ccmbrl/PixelPendulum-v1", dt=0.1)
+    torch.manual_seed(0)
+    untrained = FrameAE.for_env(env, hidden=8, dynamics_kwargs={"hidden": 8})
+    errs = kstep_errors(untrained, env, k_max=3, n_trajectories=2)
+    assert {f"kstep/{kind}_{k}" for kind in ("latent", "reward") for k in (1, 2, 3)} == set(errs)
+    assert all(np.isfinite(v) for v in errs.values())
+    assert errs["kstep/reward_1"] > 0.5  # an untrained reward head is far off
+    with pytest.raises(ValueError, match="k_max"):
+        kstep_errors(untrained, env, k_max=0)
+
+
+def test_probe_callback_figures_land_in_fits_history(pixel_data):
+    from ccmbrl.evaluation import ProbeCallback
+
+    env, ds = pixel_data
+    torch.manual_seed(0)
+    model = FrameAE.for_env(env, hidden=8, dynamics_kwargs={"hidden": 8})
+    cb = ProbeCallback(ds, env=env, k_max=2)
+    hist = fit(model, ds, epochs=1, batch_size=64, seed=0, callback=cb)
+    assert {"probe/r2_x1", "kstep/latent_2", "kstep/reward_1"} <= set(hist[-1])
+    assert len(cb.history) == 1  # probed once per epoch, not twice

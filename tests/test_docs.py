@@ -23,7 +23,7 @@ MODULES = [
     "ccmbrl.envs", "ccmbrl.data", "ccmbrl.models", "ccmbrl.control", "ccmbrl.losses",
     "ccmbrl.training", "ccmbrl.planning", "ccmbrl.agents", "ccmbrl.compare",
     "ccmbrl.evaluation", "ccmbrl.stats", "ccmbrl.report", "ccmbrl.sweep", "ccmbrl.threads",
-    "ccmbrl.cli", "ccmbrl.tasks", "ccmbrl.recipes", "ccmbrl.probes", "ccmbrl.oracle",
+    "ccmbrl.cli", "ccmbrl.tasks", "ccmbrl.recipes", "ccmbrl.oracle",
     "ccmbrl.demo",
 ]  # fmt: skip
 

@@ -8,6 +8,8 @@ Split by job:
 - :mod:`~ccmbrl.evaluation.controllers` — the :class:`Controller` protocol and what plugs into
   it: latent MPC, the oracle, an SB3 policy, zero and random baselines;
 - :mod:`~ccmbrl.evaluation.diagnostics` — controllability, linear probe, k-step prediction errors;
+- :mod:`~ccmbrl.evaluation.probes` — held-out latent probes (R² per state component) and k-step
+  open-loop latent / reward errors, also as a ``fit`` callback for TensorBoard;
 - :mod:`~ccmbrl.evaluation.figures` — the prediction strip, ``save_figure``.
 
 Every name is importable from ``ccmbrl.evaluation`` itself.
@@ -46,6 +48,7 @@ from ccmbrl.evaluation.diagnostics import (
     true_trajectory,
 )
 from ccmbrl.evaluation.figures import prediction_strip, save_figure
+from ccmbrl.evaluation.probes import ProbeCallback, kstep_errors, probe_r2
 from ccmbrl.evaluation.protocols import (
     PROTOCOLS,
     Protocol,
@@ -57,6 +60,9 @@ from ccmbrl.evaluation.protocols import (
 )
 
 __all__ = [
+    "ProbeCallback",
+    "kstep_errors",
+    "probe_r2",
     "PROTOCOLS",
     "Controller",
     "LatentMPC",

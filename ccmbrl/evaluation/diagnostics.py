@@ -20,8 +20,8 @@ import torch
 from ccmbrl.control import log_det_gramian, log_min_eig_gramian
 from ccmbrl.envs import base_env_id, reset_to_state
 from ccmbrl.evaluation.controllers import RandomController, ZeroController
+from ccmbrl.evaluation.protocols import state_features
 from ccmbrl.models.base import WorldModel, to_model_action
-from ccmbrl.probes import state_features  # one home: the probes' features
 
 __all__ = [
     "LinearProbe",

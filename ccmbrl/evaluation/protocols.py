@@ -24,7 +24,7 @@ import gymnasium as gym
 import numpy as np
 
 from ccmbrl.envs import base_env_id
-from ccmbrl.tasks import get_task
+from ccmbrl.tasks import TASKS, get_task
 
 __all__ = [
     "PROTOCOLS",
@@ -33,6 +33,8 @@ __all__ = [
     "check_protocol",
     "get_protocol",
     "quadratic_state_cost",
+    "state_feature_names",
+    "state_features",
     "wrap_angle",
 ]
 
@@ -211,3 +213,37 @@ def quadratic_state_cost(
     Qm = np.eye(x.shape[-1]) * Q if np.ndim(Q) == 0 else np.asarray(Q)
     Rm = np.eye(u.shape[-1]) * R if np.ndim(R) == 0 else np.asarray(R)
     return float(np.einsum("ti,ij,tj->", x, Qm, x) + np.einsum("ti,ij,tj->", u, Rm, u))
+
+
+def state_features(states: np.ndarray, base_id: str | None) -> np.ndarray:
+    """True states with each angle replaced by (cos θ, sin θ), so a probe can fit them.
+
+    :param states: ``(..., d)``
+    :param base_id: base env id (its task's ``angle_indices``)
+    :return: ``(..., d + #angles)``
+    """
+    states = np.asarray(states, dtype=np.float64)
+    task = TASKS.get(base_id or "")
+    angles = task.angle_indices if task is not None else ()
+    cols = []
+    for i in range(states.shape[-1]):
+        if i in angles:
+            cols += [np.cos(states[..., i]), np.sin(states[..., i])]
+        else:
+            cols.append(states[..., i])
+    return np.stack(cols, -1)
+
+
+def state_feature_names(d: int, base_id: str | None) -> list[str]:
+    """Names of :func:`state_features`' columns (``cos_x0``, ``sin_x0``, ``x1``, …).
+
+    :param d: state size
+    :param base_id: base env id
+    :return: names
+    """
+    task = TASKS.get(base_id or "")
+    angles = task.angle_indices if task is not None else ()
+    names: list[str] = []
+    for i in range(d):
+        names += [f"cos_x{i}", f"sin_x{i}"] if i in angles else [f"x{i}"]
+    return names

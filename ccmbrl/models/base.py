@@ -434,8 +434,20 @@ class WorldModel(nn.Module):
             from ccmbrl.tasks import TASKS
 
             spec = env.unwrapped.spec
-            task = TASKS.get(_base_id(env) or (spec.id if spec is not None else ""))
+            base = _base_id(env) or (spec.id if spec is not None else None)
+            task = TASKS.get(base or "")
             kwargs = {**cls.task_defaults(task), **kwargs}
+            model = cls.for_spaces(obs_space, act_space, **kwargs)
+            # what the model is for, so fit refuses data of another env or time step
+            from ccmbrl.data import space_to_json
+
+            model.trained_on = {
+                "env_id": env.spec.id if env.spec is not None else None,
+                "base_env_id": base,
+                "action_space": space_to_json(act_space),
+                "dt": None if task is None else task.env_dt(env),
+            }
+            return model
         return cls.for_spaces(obs_space, act_space, **kwargs)
 
     # -- persistence ---------------------------------------------------------------------------

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ccmbrl.models.base import WorldModel, register_model, space_action_dim
+from ccmbrl.models.base import WorldModel, register_model
 from ccmbrl.models.mlp import MLP, mlp
 
 
@@ -168,23 +168,6 @@ class FrameAE(WorldModel):
     def has_reward(self) -> bool:  # type: ignore[override]
         """Whether the inner dynamics model has a reward head."""
         return self.dynamics.has_reward
-
-    @classmethod
-    def for_spaces(cls, observation_space: gym.Space, action_space: gym.Space, **kwargs: Any):
-        """Build the model for a pixel observation space ``(frames, H, W)`` and an action space.
-
-        :param observation_space: the pixel env's observation space
-        :param action_space: its action space
-        :param kwargs: further constructor arguments
-        :return: the model
-        """
-        shape = getattr(observation_space, "shape", None)
-        if not isinstance(observation_space, gym.spaces.Box) or shape is None or len(shape) != 3:
-            raise ValueError(
-                f"observation space {observation_space!r} is not a (frames, H, W) image Box: "
-                "wrap the env in ccmbrl.envs.PixelObservation or use a ccmbrl/Pixel* env id"
-            )
-        return cls(tuple(shape), space_action_dim(action_space), **kwargs)
 
     @classmethod
     def task_defaults(cls, task: Any) -> dict[str, Any]:

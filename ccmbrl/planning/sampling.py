@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from torch import nn
@@ -173,44 +174,21 @@ class ICEM(CEM):
     """iCEM (Pinneri et al. 2020): CEM with smooth coloured-noise samples, elites kept between
     iterations and shifted between steps, a shrinking population, and the best sequence returned.
 
-    The defaults are the ones measured best on the pendulum swing-up (docs/planners.md).
-    Arguments are :class:`CEM`'s.
+    Arguments are :class:`CEM`'s; only the defaults differ (:attr:`DEFAULTS`, the ones measured
+    best on the pendulum swing-up, docs/planners.md).
     """
 
-    def __init__(
-        self,
-        num_samples: int = 500,
-        num_elites: int = 50,
-        iterations: int = 5,
-        momentum: float = 0.1,
-        warm_start: bool = True,
-        *,
-        horizon: int = 10,
-        seed: int | None = None,
-        init_std: float = 0.5,
-        min_std: float = 0.05,
-        uniform_mix: float = 0.5,
-        noise_beta: float = 2.0,
-        keep_elites: float = 0.3,
-        population_decay: float = 1.25,
-        return_best: bool = True,
-    ) -> None:
-        super().__init__(
-            num_samples,
-            num_elites,
-            iterations,
-            momentum,
-            warm_start,
-            horizon=horizon,
-            seed=seed,
-            init_std=init_std,
-            min_std=min_std,
-            uniform_mix=uniform_mix,
-            noise_beta=noise_beta,
-            keep_elites=keep_elites,
-            population_decay=population_decay,
-            return_best=return_best,
-        )
+    #: The arguments in which iCEM's defaults differ from :class:`CEM`'s.
+    DEFAULTS = {
+        "init_std": 0.5,
+        "noise_beta": 2.0,
+        "keep_elites": 0.3,
+        "population_decay": 1.25,
+        "return_best": True,
+    }
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **{**self.DEFAULTS, **kwargs})
 
 
 @register_planner("mppi")
