@@ -34,7 +34,7 @@ from _common import write_result
 
 import ccmbrl
 from ccmbrl import evaluation as ev
-from ccmbrl.data import TransitionDataset, collect
+from ccmbrl.data import collect
 from ccmbrl.models import E2C, MLP, FrameAE
 from ccmbrl.oracle import swingup_limit
 from ccmbrl.planning import RewardObjective, StateOracle, make_planner
@@ -49,27 +49,6 @@ TARGETS = {  # issues 8 and 9
     "cartpole_state_vs_oracle": 0.95,
     "cartpole_pixel_vs_oracle": 0.90,
 }
-
-
-def state_dataset(pixel_ds: TransitionDataset, env: gym.Env) -> TransitionDataset:
-    """The same transitions with Gymnasium's state observation instead of the frames."""
-    base = env.unwrapped
-
-    def obs(states: np.ndarray) -> np.ndarray:
-        if type(base).__name__ == "PendulumEnv":
-            return np.stack([np.cos(states[:, 0]), np.sin(states[:, 0]), states[:, 1]], -1)
-        return states
-
-    shape = (3,) if type(base).__name__ == "PendulumEnv" else (4,)
-    return TransitionDataset.from_tensors(
-        obs=torch.tensor(obs(pixel_ds.state.numpy()), dtype=torch.float32),
-        next_obs=torch.tensor(obs(pixel_ds.next_state.numpy()), dtype=torch.float32),
-        action=pixel_ds.action,
-        reward=pixel_ds.reward,
-        terminated=pixel_ds.terminated,
-        observation_space=gym.spaces.Box(-np.inf, np.inf, shape, np.float32),
-        action_space=pixel_ds.action_space,
-    )
 
 
 def evaluate_row(name, model, env, protocol, steps, n_starts, *, latent_fn=None, cost=None):
@@ -104,7 +83,7 @@ def run_task(env_id, protocol_name, dt, n_data, steps, n_starts, args):
         **MLP.task_defaults(get_task(env)),
     )  # fmt: skip
     t = time.perf_counter()
-    train_model(mlp, state_dataset(ds, env), seed=args.seed, epochs=5 if args.quick else None)
+    train_model(mlp, oracle.state_dataset(ds), seed=args.seed, epochs=5 if args.quick else None)
     mlp.eval()
     rows["MLP (state)"] = evaluate_row(
         "mlp", mlp, env, protocol, steps, n_starts, latent_fn=ev.oracle_latent_fn(oracle)

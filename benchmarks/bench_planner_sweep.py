@@ -19,7 +19,6 @@ import gymnasium as gym
 import numpy as np
 import torch
 from _common import write_result
-from bench_control import state_dataset
 
 from ccmbrl import evaluation as ev
 from ccmbrl.data import collect
@@ -60,7 +59,7 @@ def main() -> None:
     torch.manual_seed(0)
     ds = collect(env, 1_000 if args.quick else 15_000, seed=0)
     mlp = MLP.for_spaces(gym.spaces.Box(-np.inf, np.inf, (3,)), env.action_space)
-    train_model(mlp, state_dataset(ds, env), seed=0, epochs=3 if args.quick else None)
+    train_model(mlp, oracle.state_dataset(ds), seed=0, epochs=3 if args.quick else None)
     mlp.eval()
     latent_fn = ev.oracle_latent_fn(oracle)
     rows = []

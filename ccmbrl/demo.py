@@ -71,22 +71,6 @@ class DemoConfig:
         return cls(n_train=600, n_starts=2, steps=8, epochs=1, dynamics_epochs=2, state_epochs=2)
 
 
-def _state_dataset(ds: TransitionDataset) -> TransitionDataset:
-    def obs(s: np.ndarray) -> torch.Tensor:  # Pendulum-v1's own observation (cos θ, sin θ, θ̇)
-        return torch.tensor(np.stack([np.cos(s[:, 0]), np.sin(s[:, 0]), s[:, 1]], -1)).float()
-
-    return TransitionDataset.from_tensors(
-        obs=obs(np.asarray(ds.state)),
-        next_obs=obs(np.asarray(ds.next_state)),
-        action=ds.action,
-        reward=ds.reward,
-        terminated=ds.terminated,
-        observation_space=gym.spaces.Box(-np.inf, np.inf, (3,), np.float32),
-        action_space=ds.action_space,
-        meta={"base_env_id": "Pendulum-v1"},
-    )
-
-
 def _controllability(model: Any, ds: TransitionDataset, latent_fn: Any) -> dict[str, float]:
     """ln det W, ln λ_min W and the reparametrisation-invariant ln det W of a pixel model."""
     if latent_fn is not None:  # the state rows: their latent is the true state, not learned
@@ -172,8 +156,9 @@ def run_demo(
     torch.manual_seed(cfg.seed)
     state = MLP((3,), 1)
     t = time.perf_counter()
-    train_model(state, _state_dataset(ds), seed=cfg.seed, epochs=cfg.state_epochs,
-                tensorboard_log=tb, tb_log_name="MLP_state")  # fmt: skip
+    state_ds = StateOracle(env=env).state_dataset(ds)
+    train_model(state, state_ds, seed=cfg.seed, epochs=cfg.state_epochs, tensorboard_log=tb,
+                tb_log_name="MLP_state")  # fmt: skip
     state_s = time.perf_counter() - t
 
     set_threads(threads, work="plan")

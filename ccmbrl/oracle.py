@@ -156,6 +156,30 @@ class StateOracle(WorldModel):
             return torch.stack([torch.atan2(z[..., 1], z[..., 0]), z[..., 2]], dim=-1)
         return z.clone()
 
+    def state_dataset(self, dataset: Any) -> Any:
+        """The same transitions with the oracle's latent (the base env's own state observation:
+        Pendulum ``(cos θ, sin θ, θ̇)``, CartPole ``(x, ẋ, θ, θ̇)``) instead of the frames, to
+        train a state model (``MLP``) on exactly the data a pixel model sees.
+
+        :param dataset: a ``TransitionDataset`` with ``state`` and ``next_state``
+        :return: a ``TransitionDataset`` of float32 state observations
+        """
+        from ccmbrl.data import TransitionDataset
+
+        if getattr(dataset, "state", None) is None or getattr(dataset, "next_state", None) is None:
+            raise ValueError("the dataset has no true states: collect it with ccmbrl.data.collect")
+        n = self.latent_dim
+        return TransitionDataset.from_tensors(
+            obs=self.state_to_latent(torch.as_tensor(dataset.state)).float(),
+            next_obs=self.state_to_latent(torch.as_tensor(dataset.next_state)).float(),
+            action=dataset.action,
+            reward=dataset.reward,
+            terminated=dataset.terminated,
+            observation_space=gym.spaces.Box(-np.inf, np.inf, (n,), np.float32),
+            action_space=dataset.action_space,
+            meta={**dict(getattr(dataset, "meta", None) or {}), "observation": "state"},
+        )
+
     # -- the WorldModel interface ---------------------------------------------------------------
     def encode(self, obs: torch.Tensor) -> torch.distributions.Normal:
         """A (near-)point-mass posterior at the latent of true states ``(..., d)``.

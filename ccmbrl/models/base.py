@@ -218,6 +218,8 @@ class WorldModel(nn.Module):
 
     #: Whether :meth:`reward` is implemented (planning on the predicted return is possible).
     has_reward: bool = False
+    #: Dimensions of the observations :meth:`for_spaces` accepts: 3 for images, 1 for states.
+    obs_ndim: int = 3
 
     def __init__(self, obs_shape: tuple[int, ...], action_dim: int, latent_dim: int) -> None:
         super().__init__()
@@ -388,15 +390,25 @@ class WorldModel(nn.Module):
 
     @classmethod
     def for_spaces(cls, observation_space: gym.Space, action_space: gym.Space, **kwargs: Any):
-        """Build the model for a pixel observation space and an action space.
+        """Build the model for an observation space of its kind and an action space.
 
-        :param observation_space: a ``Box`` of shape ``(frames, H, W)``
+        The observation space must be a ``Box`` with :attr:`obs_ndim` dimensions: ``(frames,
+        H, W)`` images for pixel models, ``(d,)`` for state models.
+
+        :param observation_space: the env's observation space
         :param action_space: a ``Box`` or ``Discrete`` action space
         :param kwargs: further constructor arguments (e.g. ``latent_dim``)
         :return: the model
         """
         shape = getattr(observation_space, "shape", None)
-        if not isinstance(observation_space, gym.spaces.Box) or shape is None or len(shape) != 3:
+        box = isinstance(observation_space, gym.spaces.Box) and shape is not None
+        if not box or len(shape) != cls.obs_ndim:
+            if cls.obs_ndim == 1:
+                raise ValueError(
+                    f"observation space {observation_space!r} is not a flat state Box (d,): "
+                    f"{cls.__name__} needs state observations (e.g. 'Pendulum-v1'); for pixels "
+                    "use a pixel model"
+                )
             raise ValueError(
                 f"observation space {observation_space!r} is not a (frames, H, W) image Box: "
                 "wrap the env in ccmbrl.envs.PixelObservation or use a ccmbrl/Pixel* env id"

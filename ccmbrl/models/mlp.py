@@ -6,12 +6,11 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
 
-from ccmbrl.models.base import WorldModel, register_model, space_action_dim
+from ccmbrl.models.base import WorldModel, register_model
 
 _ACTIVATIONS = {"silu": nn.SiLU, "relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 
@@ -91,6 +90,7 @@ class MLP(WorldModel):
     #: 15,000 transitions bring the normalised one-step error to 5e-4, where planning on the
     #: model reaches the physical limit; 40 epochs leave 3e-3 and lose a third of it).
     train_defaults = {"epochs": 100, "batch_size": 256, "lr": 1e-3}
+    obs_ndim = 1  # for_spaces takes flat state observations
 
     def __init__(
         self,
@@ -142,23 +142,6 @@ class MLP(WorldModel):
         return self.with_reward
 
     # -- construction ------------------------------------------------------------------------
-    @classmethod
-    def for_spaces(cls, observation_space: gym.Space, action_space: gym.Space, **kwargs: Any):
-        """Build the model for a flat Box observation space and a Box or Discrete action space.
-
-        :param observation_space: a ``Box`` of shape ``(d,)``
-        :param action_space: the env's action space
-        :param kwargs: further constructor arguments
-        :return: the model
-        """
-        shape = getattr(observation_space, "shape", None)
-        if not isinstance(observation_space, gym.spaces.Box) or shape is None or len(shape) != 1:
-            raise ValueError(
-                f"observation space {observation_space!r} is not a flat state Box (d,): MLP "
-                "needs state observations (e.g. 'Pendulum-v1'); for pixels use a pixel model"
-            )
-        return cls(tuple(shape), space_action_dim(action_space), **kwargs)
-
     @classmethod
     def task_defaults(cls, task: Any) -> dict[str, Any]:
         """A termination head for envs that terminate.
