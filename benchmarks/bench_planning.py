@@ -35,7 +35,6 @@ from ccmbrl.models.base import WorldModel
 from ccmbrl.planning import (
     QuadraticCost,
     StateOracle,
-    default_horizon,
     goal_state_for,
     make_planner,
 )
@@ -185,7 +184,7 @@ def swing_up_time_in_goal(name: str, kw: dict, starts: int, steps: int) -> dict:
     """Control quality with perfect dynamics: StateOracle + planner on Gymnasium's Pendulum.
 
     PCC-style swing-up at the paper's dt = 0.1: start θ ∈ [0.9π, 0.95π] from upright at rest,
-    horizon ``default_horizon`` (10 = 1 s), goal |θ| ≤ π/6; Q = diag(1, 1, 0.1) on
+    horizon 10 (1 s), goal |θ| ≤ π/6; Q = diag(1, 1, 0.1) on
     (cos θ, sin θ, θ̇), R = 0.01. Returns the time-in-goal per start.
     """
     env = gym.make("Pendulum-v1")
@@ -193,7 +192,8 @@ def swing_up_time_in_goal(name: str, kw: dict, starts: int, steps: int) -> dict:
     env.unwrapped.dt = 0.1
     oracle = StateOracle(env=env)
     cost = QuadraticCost(oracle.state_to_latent(goal_state_for("Pendulum-v1")), Q=[1, 1, 0.1])
-    planner = make_planner(name, horizon=default_horizon("Pendulum-v1", 0.1), seed=0, **kw)
+    # pinned at 10 (1 s), the horizon this row was recorded at; the task's default is now 20
+    planner = make_planner(name, horizon=10, seed=0, **kw)
     fractions = []
     for theta0 in np.linspace(0.9 * np.pi, 0.95 * np.pi, starts):
         env.unwrapped.state = np.array([theta0, 0.0])
