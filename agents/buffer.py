@@ -21,7 +21,7 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from ccmbrl._atomic import remove_stale_leftovers
 from ccmbrl.data import TransitionDataset
 
-__all__ = ["add_dataset", "as_dataset", "make_replay_buffer", "transitions"]
+__all__ = ["add_dataset", "as_dataset", "make_replay_buffer", "step_transitions", "transitions"]
 
 
 class _QuietStorageInit(logging.Filter):
@@ -109,6 +109,39 @@ def transitions(
         terminated=torch.as_tensor(np.asarray(terminated), dtype=torch.bool).reshape(n),
         batch_size=[n],
     )
+
+
+def step_transitions(
+    observation_space: spaces.Box,
+    action_space: spaces.Space,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    new_obs: np.ndarray,
+    rewards: np.ndarray,
+    dones: np.ndarray,
+    infos: list,
+) -> TensorDict:
+    """The transitions of one VecEnv step, with each finished episode's true last observation.
+
+    :param observation_space: the env's observation space
+    :param action_space: the env's action space
+    :param obs: observations before the step ``(n_envs, *obs_shape)``
+    :param actions: the actions taken
+    :param new_obs: what ``step`` returned (reset observations for finished episodes)
+    :param rewards: rewards ``(n_envs,)``
+    :param dones: episode ends ``(n_envs,)``
+    :param infos: the step's infos (``terminal_observation``, ``TimeLimit.truncated``)
+    :return: a TensorDict of batch size ``[n_envs]``
+    """
+    # VecEnvs reset automatically: the true next observation of a finished episode is in info.
+    next_obs = np.array(new_obs, copy=True)
+    terminated = np.zeros(len(dones), dtype=bool)
+    for i, done in enumerate(dones):
+        if done:
+            if infos[i].get("terminal_observation") is not None:
+                next_obs[i] = infos[i]["terminal_observation"]
+            terminated[i] = not infos[i].get("TimeLimit.truncated", False)
+    return transitions(observation_space, action_space, obs, actions, next_obs, rewards, terminated)
 
 
 def add_dataset(

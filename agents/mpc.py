@@ -1,25 +1,25 @@
-"""MPCAgent: model-based RL (world model refitted on a replay buffer + MPC) as an SB3 algorithm."""
+"""MPCAgent: model-based RL (world model refitted on a replay buffer + MPC) as an SB3 algorithm.
+
+The class keeps SB3's protocol (``__init__``, ``_setup_model``, ``learn``, ``train``, ``save`` /
+``load``); how its pieces are built from the arguments and the env is in
+:mod:`ccmbrl.agents._setup`, its replay buffer in :mod:`ccmbrl.agents.buffer` and its zips in
+:mod:`ccmbrl.agents._io`.
+"""
 
 from __future__ import annotations
 
-import dataclasses
-import shutil
 import sys
 import time
 import warnings
-import weakref
 from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
 
-import gymnasium as gym
 import numpy as np
 import torch
-from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 from torchrl.data import TensorDictReplayBuffer
 
 from ccmbrl.agents._io import (
@@ -28,96 +28,27 @@ from ccmbrl.agents._io import (
     load_agent_safely,
     save_agent,
 )
-from ccmbrl.agents.buffer import add_dataset, as_dataset, make_replay_buffer, transitions
+from ccmbrl.agents._setup import (  # noqa: F401  (DEFAULT_PIXEL_MODEL: importable from here too)
+    DEFAULT_PIXEL_MODEL,
+    check_arguments,
+    check_planner,
+    check_spaces,
+    default_model_name,
+    env_facts,
+    probe_env,
+    resolve_policy,
+    setup_buffer,
+    with_controllability,
+)
+from ccmbrl.agents.buffer import as_dataset, step_transitions
 from ccmbrl.agents.policy import MPCPolicy
 from ccmbrl.data import TransitionDataset
-from ccmbrl.envs import base_env_id, reset_to_state
-from ccmbrl.losses import ControllabilityLoss
 from ccmbrl.models import MODELS
 from ccmbrl.models.base import WorldModel
 from ccmbrl.recipes import recipe, train_model
 from ccmbrl.tasks import TASKS
 
 SelfMPCAgent = TypeVar("SelfMPCAgent", bound="MPCAgent")
-
-#: The pixel world model ``MPCAgent(policy="auto")`` builds for image observations.
-DEFAULT_PIXEL_MODEL = "FrameAE"
-
-
-def _resolve_policy(policy: Any) -> tuple[type[BasePolicy], type[WorldModel] | None, Any]:
-    """``policy`` argument -> (policy class, world-model class, world-model instance or None)."""
-    if isinstance(policy, WorldModel):
-        return MPCPolicy, type(policy), policy
-    if isinstance(policy, type) and issubclass(policy, WorldModel):
-        return MPCPolicy, policy, None
-    if isinstance(policy, type) and issubclass(policy, MPCPolicy):
-        return policy, None, None  # SB3's load() path: the world model comes from the saved data
-    if isinstance(policy, str):
-        if policy in ("MPCPolicy", "auto"):
-            return MPCPolicy, None, None  # "auto": chosen from the observation space at setup
-        by_lower = {name.lower(): cls for name, cls in MODELS.items()}
-        if policy.lower() in by_lower:
-            return MPCPolicy, by_lower[policy.lower()], None
-        raise ValueError(
-            f"policy={policy!r} is not a known world model: use one of {sorted(MODELS)}, "
-            "a WorldModel subclass, or a WorldModel instance"
-        )
-    raise TypeError(
-        f"policy={policy!r} is not supported: pass a world-model name ({sorted(MODELS)}), "
-        "a WorldModel subclass, or a WorldModel instance"
-    )
-
-
-def _probe_env(env: VecEnv) -> tuple[gym.Env, bool]:
-    """A single env like the VecEnv's first one: a fresh copy from its spec when there is one.
-
-    :return: ``(env, is_copy)``; a copy must be closed by the caller
-    """
-    spec = env.get_attr("spec", indices=[0])[0]
-    if spec is not None:
-        # Monitor and other wrappers without recorded arguments cannot be re-made: drop them
-        for candidate in (spec, dataclasses.replace(spec, additional_wrappers=())):
-            try:
-                copy = gym.make(candidate)
-            except (ValueError, TypeError, gym.error.Error):
-                continue
-            if copy.observation_space == env.observation_space:
-                return copy, True
-            copy.close()
-    # VecEnv wrappers that change the observations (VecFrameStack, VecTransposeImage, ...): the
-    # goal image is rendered by the pixel env itself, so the agent must see its observations
-    inner, changed = env, []
-    while isinstance(inner, VecEnvWrapper):
-        if inner.observation_space != inner.venv.observation_space:
-            changed.append(type(inner).__name__)
-        inner = inner.venv
-    if changed:
-        own, seen = inner.observation_space, env.observation_space
-        frames = f"frames={seen.shape[0]}" if len(getattr(seen, "shape", ())) == 3 else "frames=N"
-        raise ValueError(
-            f"{' and '.join(changed)} changes the pixel env's observations from "
-            f"{getattr(own, 'shape', own)} to {getattr(seen, 'shape', seen)}; MPCAgent plans on "
-            "the pixel env's own observations (its goal image is rendered by that env): drop "
-            f"{changed[0]} and stack frames in the pixel env instead, e.g. "
-            f"gym.make(env_id, {frames}) or register_pixel_env(..., {frames})"
-        )
-    if isinstance(inner, DummyVecEnv):
-        return inner.envs[0], False
-    raise ValueError(
-        f"cannot build a copy of the envs of {type(inner).__name__}: they have no re-makeable "
-        "spec and live in other processes; register the env with gymnasium.register and pass "
-        "its id, or wrap it in a DummyVecEnv"
-    )
-
-
-def default_model_name(observation_space: spaces.Space) -> str:
-    """The world model ``MPCAgent(policy="auto")`` builds for an observation space.
-
-    :param observation_space: the env's observation space
-    :return: ``"MLP"`` for flat state observations ``(d,)``, the default pixel model for images
-    """
-    shape = getattr(observation_space, "shape", None) or ()
-    return "MLP" if len(shape) == 1 else DEFAULT_PIXEL_MODEL
 
 
 class MPCAgent(BaseAlgorithm):
@@ -196,7 +127,7 @@ class MPCAgent(BaseAlgorithm):
         device: torch.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        policy_class, model_class, model_instance = _resolve_policy(policy)
+        policy_class, model_class, model_instance = resolve_policy(policy)
         super().__init__(
             policy=policy_class,
             env=env,
@@ -209,48 +140,22 @@ class MPCAgent(BaseAlgorithm):
             support_multi_env=True,
             seed=seed,
         )
-        if not (isinstance(beta, (int, float)) and np.isfinite(beta) and beta >= 0):
-            raise ValueError(f"beta={beta!r} must be a finite number >= 0 (0 disables the term)")
-        for name, value, low in (
-            ("learning_starts", learning_starts, 0),
-            ("train_freq", train_freq, 1),
-            ("n_epochs", 1 if n_epochs is None else n_epochs, 1),
-            ("batch_size", 1 if batch_size is None else batch_size, 1),
-            ("buffer_size", buffer_size, 1),
-        ):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise ValueError(f"{name}={value!r} must be an integer >= {low}")
-        if horizon is not None and (
-            isinstance(horizon, (bool, np.bool_))
-            or not isinstance(horizon, (int, np.integer))
-            or horizon < 1
-        ):
-            raise ValueError(
-                f"horizon={horizon!r} must be a positive whole number of steps (e.g. horizon=10) "
-                "or None (the env's default)"
-            )
-        if goal_state is not None:
-            goal = np.asarray(goal_state)
-            if goal.dtype.kind not in "biuf" or goal.ndim != 1 or not np.isfinite(goal).all():
-                raise ValueError(
-                    f"goal_state={goal_state!r} must be a 1-D array of finite numbers shaped like "
-                    "info['state'] (e.g. [0.0, 0.0] for the pendulum upright at rest)"
-                )
+        check_arguments(
+            beta=beta,
+            learning_starts=learning_starts,
+            train_freq=train_freq,
+            n_epochs=n_epochs,
+            batch_size=batch_size,
+            buffer_size=buffer_size,
+            horizon=horizon,
+            goal_state=goal_state,
+        )
         self.world_model_class = model_class
         self.objective = objective
         self._world_model_init = model_instance
         self.world_model_config: dict[str, Any] | None = None
         self.beta = float(beta)
-        self.plugins = list(plugins or [])
-        has_controllability = any(isinstance(p, ControllabilityLoss) for p in self.plugins)
-        if has_controllability and self.beta > 0:
-            raise ValueError(
-                f"beta={beta} and a ControllabilityLoss in plugins both set the regulariser: "
-                "pass one of them"
-            )
-        if not has_controllability:
-            # beta = 0 still logs controllability/* (measured without gradients)
-            self.plugins.append(ControllabilityLoss(beta=self.beta))
+        self.plugins = with_controllability(beta, plugins)
         self.planner = planner
         self.horizon = horizon
         self.planner_kwargs = dict(planner_kwargs or {})
@@ -269,56 +174,32 @@ class MPCAgent(BaseAlgorithm):
         self.replay_buffer: TensorDictReplayBuffer | None = None
 
         if self.env is not None:
-            self._check_spaces()
+            check_spaces(self.observation_space, self.action_space)
         if _init_setup_model:
             self._setup_model()
 
     # -- setup ---------------------------------------------------------------------------------
-    def _check_spaces(self) -> None:
-        if not isinstance(self.action_space, (spaces.Box, spaces.Discrete)):
-            raise TypeError(
-                f"action space {self.action_space!r} is not supported by MPCAgent: planners handle "
-                "gymnasium.spaces.Box and Discrete actions"
-            )
-        if not isinstance(self.observation_space, spaces.Box):
-            raise TypeError(
-                f"observation space {self.observation_space!r} is not supported: MPCAgent needs "
-                "Box observations (images of a pixel env, or a flat state vector)"
-            )
-
     def _env_facts(self, need_goal: bool) -> None:
         """Base id, default horizon and (for the quadratic objective) the goal observation, read
         from a copy of the env."""
-        probe, is_copy = _probe_env(self.env)
+        probe, is_copy = probe_env(self.env)
         try:
-            self.base_env_id = base_env_id(probe)
-            task = TASKS.get(self.base_env_id)
-            default_goal = None if task is None else task.goal()
-            if self.horizon is None:  # envs without a registered task: 10 steps
-                self.horizon = 10 if task is None else task.default_horizon(task.env_dt(probe))
-            if not need_goal:
-                return
-            if self.goal_state is None:
-                if default_goal is None:
-                    raise ValueError(
-                        f"no default goal state for {self.base_env_id!r}: pass goal_state=<the "
-                        "true state to steer to> (shaped like info['state'])"
-                    )
-                self.goal_state = np.asarray(default_goal, dtype=np.float64)
-            try:
-                obs, _ = reset_to_state(probe, self.goal_state, seed=self.seed)
-            except TypeError as err:
-                raise ValueError(
-                    f"objective='quadratic' needs a goal observation, which only a pixel env can "
-                    f"render ({err}): use objective='return' with a reward-head model (e.g. "
-                    "'MLP') on a state env"
-                ) from err
-            self.goal_obs = np.asarray(obs, dtype=self.observation_space.dtype).copy()
+            facts = env_facts(
+                probe,
+                horizon=self.horizon,
+                goal_state=self.goal_state,
+                need_goal=need_goal,
+                seed=self.seed,
+                obs_dtype=self.observation_space.dtype,
+            )
         finally:
             if is_copy:
                 probe.close()
             else:
                 self._last_obs = None  # the training env itself was moved: reset before learning
+        self.base_env_id, self.horizon = facts.base_env_id, facts.horizon
+        if need_goal:
+            self.goal_state, self.goal_obs = facts.goal_state, facts.goal_obs
 
     def _build_world_model(self) -> WorldModel:
         if self.world_model_class is None:
@@ -373,31 +254,20 @@ class MPCAgent(BaseAlgorithm):
             objective=self.objective,
         )
         self.policy = self.policy.to(self.device)
-        self._check_planner()
+        # plan once from the goal latent so an unsupported action space fails here, clearly
+        check_planner(self.policy, self.planner, self.action_space)
         self._setup_buffer()
 
-    def _check_planner(self) -> None:
-        """Plan once from the goal latent so an unsupported action space fails here, clearly."""
-        z = self.policy.goal_latent.unsqueeze(0)
-        cost = self.policy.cost  # outside the try: a bad cost_Q / cost_R is the cost's error
-        try:
-            self.policy.planner.plan(self.policy.world_model, z, cost, self.action_space)
-        except (TypeError, ValueError, NotImplementedError) as err:
-            raise TypeError(
-                f"planner {self.planner!r} cannot plan for the action space {self.action_space}: "
-                f"{err}. Choose another planner (e.g. 'cem') or env"
-            ) from err
-        self.policy.reseed()
-
     def _setup_buffer(self) -> None:
-        self.replay_buffer, self._buffer_dir = make_replay_buffer(self.buffer_size, self.batch_size)
-        # Remove the memmap files with the agent (or at interpreter exit).
-        self._buffer_cleanup = weakref.finalize(self, shutil.rmtree, self._buffer_dir, True)
-        if self._seed_dataset is not None:
-            add_dataset(
-                self.replay_buffer, self._seed_dataset, self.observation_space, self.action_space
-            )
-            self._seed_dataset = None
+        self.replay_buffer, self._buffer_dir, self._buffer_cleanup = setup_buffer(
+            self,
+            self.buffer_size,
+            self.batch_size,
+            self._seed_dataset,
+            self.observation_space,
+            self.action_space,
+        )
+        self._seed_dataset = None
 
     def buffer_dataset(self) -> TransitionDataset:
         """The replay buffer's content as a ``TransitionDataset`` (memory-mapped views, no copy).
@@ -551,23 +421,16 @@ class MPCAgent(BaseAlgorithm):
         dones: np.ndarray,
         infos: list,
     ) -> None:
-        # VecEnvs reset automatically: the true next observation of a finished episode is in info.
-        next_obs = np.array(new_obs, copy=True)
-        terminated = np.zeros(len(dones), dtype=bool)
-        for i, done in enumerate(dones):
-            if done:
-                if infos[i].get("terminal_observation") is not None:
-                    next_obs[i] = infos[i]["terminal_observation"]
-                terminated[i] = not infos[i].get("TimeLimit.truncated", False)
         self.replay_buffer.extend(
-            transitions(
+            step_transitions(
                 self.observation_space,
                 self.action_space,
                 self._last_obs,
                 actions,
-                next_obs,
+                new_obs,
                 rewards,
-                terminated,
+                dones,
+                infos,
             )
         )
         self._last_obs = new_obs

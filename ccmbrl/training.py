@@ -1,8 +1,12 @@
-"""The one training loop, ``fit(model, dataset, plugins=[...])``: agent, CLI and sweep use it."""
+"""The one training loop, ``fit(model, dataset, plugins=[...])``: agent, CLI and sweep use it.
+
+``fit`` reads top to bottom; what it checks at its seams (dataset tensors, the model's loss) is
+in :mod:`ccmbrl._training_inputs`, and its checkpoints (resume, init_from) in
+:mod:`ccmbrl._training_state`.
+"""
 
 from __future__ import annotations
 
-import json
 import math
 import numbers
 import os
@@ -16,13 +20,11 @@ from stable_baselines3.common.logger import Image, Logger
 from stable_baselines3.common.utils import configure_logger
 from tqdm.auto import tqdm
 
-from ccmbrl.models.base import (
-    MODELS,
-    WorldModel,
-    read_checkpoint,
-    space_action_dim,
-    to_model_action,
-)
+from ccmbrl._training_inputs import check_compatible, data_spec, dataset_tensors, model_loss
+from ccmbrl._training_state import load_init, read_resume, restore, training_state
+from ccmbrl.models.base import WorldModel
+
+__all__ = ["NonFiniteLossError", "dataset_tensors", "evaluate", "fit", "model_loss"]
 
 #: Formats that cannot show images (SB3 raises on them otherwise).
 _NO_IMAGE_FORMATS = ("stdout", "log", "json", "csv")
@@ -32,236 +34,10 @@ class NonFiniteLossError(FloatingPointError):
     """Training produced a NaN/inf loss or gradient; the model keeps its last good parameters."""
 
 
-def _field(dataset: Any, name: str) -> Any:
-    value = getattr(dataset, name, None)
-    if value is None and isinstance(dataset, Mapping):
-        value = dataset.get(name)
-    if value is None:
-        raise TypeError(
-            f"dataset {type(dataset).__name__} has no {name!r}: "
-            "pass a ccmbrl.data.TransitionDataset"
-        )
-    return value
-
-
-def dataset_tensors(model: WorldModel, dataset: Any) -> dict[str, torch.Tensor]:
-    """Check ``dataset`` against ``model``; return ``obs``, ``next_obs``, model-space ``action``.
-
-    Observations stay in their stored dtype (uint8: converted per batch inside the model).
-
-    :param model: the world model
-    :param dataset: a :class:`~ccmbrl.data.TransitionDataset`
-    :return: tensors of first dimension N, on the CPU
-    """
-    obs = torch.as_tensor(_field(dataset, "obs"))
-    next_obs = torch.as_tensor(_field(dataset, "next_obs"))
-    action_space = _field(dataset, "action_space")
-    if len(obs) == 0:
-        raise ValueError("the dataset is empty: collect some transitions first")
-    for name, x in (("obs", obs), ("next_obs", next_obs)):
-        if tuple(x.shape[1:]) != model.obs_shape:
-            raise ValueError(
-                f"dataset {name} has shape {tuple(x.shape[1:])} per sample but the model expects "
-                f"{model.obs_shape}: build the model for the dataset's env (E2C.for_env)"
-            )
-        if len(x) != len(obs):
-            raise ValueError(
-                f"dataset {name} has {len(x)} rows, obs has {len(obs)}: they must match"
-            )
-        if torch.is_floating_point(x) and not torch.isfinite(x).all():
-            raise ValueError(f"dataset {name} contains NaN or inf: check the data or the renderer")
-    m = space_action_dim(action_space)
-    if m != model.action_dim:
-        raise ValueError(
-            f"dataset action space {action_space} has model-side size {m} but the model has "
-            f"action_dim={model.action_dim}: build the model for the dataset's env"
-        )
-    action = to_model_action(action_space, torch.as_tensor(_field(dataset, "action")))
-    if len(action) != len(obs) or not torch.isfinite(action).all():
-        raise ValueError("dataset actions must be finite, one per observation")
-    out = {"obs": obs, "next_obs": next_obs, "action": action}
-    for name in ("reward", "terminated"):  # for models with reward / termination heads
-        value = getattr(dataset, name, None)
-        if value is not None:
-            out[name] = torch.as_tensor(value).reshape(len(obs))
-    return out
-
-
-def model_loss(
-    model: WorldModel, batch: Mapping[str, torch.Tensor]
-) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
-    """``model.loss(batch)`` split into the loss, the floats to log and the latents plugins reuse.
-
-    :param model: the world model
-    :param batch: a training batch
-    :return: ``(loss, info, z)``; ``z`` is what the model returned as ``info["_z"]``
-    """
-    out = model.loss(batch)
-    if not (isinstance(out, tuple) and len(out) == 2 and isinstance(out[1], Mapping)):
-        raise TypeError(
-            f"{type(model).__name__}.loss(batch) returned {type(out).__name__}: return "
-            '(loss, info) with info["_z"] the encoder mean of batch["obs"] (a tensor in the graph)'
-        )
-    loss, info = out
-    info = dict(info)
-    z = info.pop("_z", None)
-    if not torch.is_tensor(z):
-        raise TypeError(
-            f"{type(model).__name__}.loss(batch) returned info without the latents: put the "
-            'encoder mean of batch["obs"] (a tensor, kept in the graph) in info["_z"], so that '
-            "loss plugins such as ControllabilityLoss can reuse it"
-        )
-    return loss, info, z
-
-
 def _whole(value: Any, name: str, example: str) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise ValueError(f"{name}={value!r} must be a whole number >= 1, e.g. {example}")
     return int(value)
-
-
-def _base_id(env_id: str | None) -> str | None:
-    """The base env under a registered pixel env id (``ccmbrl/PixelPendulum-v1`` → Pendulum)."""
-    if env_id is None:
-        return None
-    import gymnasium as gym
-
-    try:
-        return gym.spec(env_id).kwargs.get("base_env_id") or env_id
-    except gym.error.Error:
-        return env_id
-
-
-def _data_spec(dataset: Any) -> dict[str, Any] | None:
-    """What a model trained on ``dataset`` is for: base env id and action space (JSON)."""
-    from ccmbrl.data import space_to_json
-
-    space = getattr(dataset, "action_space", None)
-    env_id = getattr(dataset, "env_id", None)
-    meta = getattr(dataset, "meta", None) or {}
-    base = meta.get("base_env_id") if isinstance(meta, Mapping) else None
-    base = base or _base_id(env_id)
-    if space is None and base is None:
-        return None
-    try:
-        space_json = None if space is None else space_to_json(space)
-    except TypeError:
-        space_json = None
-    dt = meta.get("dt") if isinstance(meta, Mapping) else None
-    return {"env_id": env_id, "base_env_id": base, "action_space": space_json, "dt": dt}
-
-
-def _check_compatible(model: WorldModel, spec: dict[str, Any] | None) -> None:
-    """Refuse data of another env than the data ``model`` was trained on (``model.trained_on``)."""
-    prev = getattr(model, "trained_on", None)
-    if not isinstance(prev, Mapping) or spec is None:
-        return
-    for key, what in (
-        ("base_env_id", "env"),
-        ("action_space", "action space"),
-        ("dt", "time step"),
-    ):
-        old, new = prev.get(key), spec.get(key)
-        if old is not None and new is not None and old != new:
-            raise ValueError(
-                f"the model was trained on data of {what} {old!r} but this dataset's {what} is "
-                f"{new!r}: build a model for this env (e.g. E2C.for_env(...)), or set "
-                "model.trained_on = None to fine-tune across envs on purpose"
-            )
-
-
-def _rng_state(gen: torch.Generator, device: torch.device) -> dict[str, Any]:
-    state = {"shuffle": gen.get_state(), "torch": torch.get_rng_state()}
-    if device.type == "cuda":
-        state["cuda"] = torch.cuda.get_rng_state(device)
-    return state
-
-
-def _plugin_state(plugin: Any) -> dict[str, Any]:
-    """A plugin's state: its ``state_dict()``, else its plain-valued attributes (e.g. auto-β)."""
-    if callable(getattr(plugin, "state_dict", None)):
-        return {"state_dict": plugin.state_dict()}
-    attrs = getattr(plugin, "__dict__", {})
-    plain = (bool, int, float, str, type(None))
-    return {"attrs": {k: v for k, v in attrs.items() if isinstance(v, plain)}}
-
-
-def _read_resume(resume: str | os.PathLike, model: WorldModel) -> dict[str, Any]:
-    path, payload = read_checkpoint(resume)
-    state = payload.get("training_state")
-    if not isinstance(state, dict):
-        raise ValueError(
-            f"{str(path)!r} holds a model but no training state (it was not written by "
-            "fit(checkpoint=...)): fine-tune from it with init_from= instead of resume="
-        )
-    name = next((k for k, v in MODELS.items() if v is type(model)), None)
-    if payload["class"] != name or json.loads(payload["config"]) != json.loads(
-        json.dumps(model.config())
-    ):
-        raise ValueError(
-            f"{str(path)!r} is a checkpoint of {payload['class']}{payload['config']} but the model "
-            f"is {type(model).__name__}{json.dumps(model.config())}: resume with the same model"
-        )
-    return {"path": path, "state": state, "state_dict": payload["state_dict"]}
-
-
-def _restore(
-    resumed: dict[str, Any],
-    resume: str | os.PathLike,
-    model: WorldModel,
-    optimizer: torch.optim.Optimizer,
-    gen: torch.Generator,
-    plugins: list[Callable],
-    settings: dict[str, Any],
-    device: torch.device,
-) -> tuple[list[dict[str, float]], int, int]:
-    """Put the model, optimiser, RNGs and plugins back as they were after the saved epoch."""
-    state, path = resumed["state"], resumed["path"]
-    try:
-        saved = state["settings"]
-        changed = {k: (saved.get(k), v) for k, v in settings.items() if saved.get(k) != v}
-        if changed:
-            diff = ", ".join(f"{k}: saved {a!r}, now {b!r}" for k, (a, b) in changed.items())
-            raise ValueError(
-                f"cannot resume from {str(path)!r} with other settings ({diff}): resume with the "
-                "interrupted run's dataset and settings (or start afresh with init_from=)"
-            )
-        model.load_state_dict(resumed["state_dict"])
-        model.to(device)
-        optimizer.load_state_dict(state["optimizer"])
-        gen.set_state(state["rng"]["shuffle"])
-        torch.set_rng_state(state["rng"]["torch"])
-        if device.type == "cuda" and "cuda" in state["rng"]:
-            torch.cuda.set_rng_state(state["rng"]["cuda"], device)
-        if len(state["plugins"]) != len(plugins):
-            raise ValueError(
-                f"{str(path)!r} was written with {len(state['plugins'])} plugins, not "
-                f"{len(plugins)}: resume with the same plugins"
-            )
-        for plugin, saved_plugin in zip(plugins, state["plugins"]):
-            if "state_dict" in saved_plugin:
-                plugin.load_state_dict(saved_plugin["state_dict"])
-            for k, v in saved_plugin.get("attrs", {}).items():
-                setattr(plugin, k, v)
-        history = [dict(h) for h in state["history"]]
-        return history, int(state["n_updates"]), int(state["epoch"]) + 1
-    except (KeyError, TypeError, RuntimeError) as e:
-        raise ValueError(
-            f"{str(resume)!r} has a damaged training state ({type(e).__name__}: {e}): start "
-            "afresh, or fine-tune from it with init_from="
-        ) from None
-
-
-def _load_init(model: WorldModel, init_from: str | os.PathLike | WorldModel) -> None:
-    src = init_from if isinstance(init_from, WorldModel) else WorldModel.load(init_from)
-    if type(src) is not type(model) or src.config() != model.config():
-        raise ValueError(
-            f"init_from holds {type(src).__name__}{src.config()} but the model is "
-            f"{type(model).__name__}{model.config()}: fine-tune from a model of the same config"
-        )
-    model.load_state_dict(src.state_dict())
-    if getattr(src, "trained_on", None) is not None:
-        model.trained_on = src.trained_on
 
 
 def _image_grid(model: WorldModel, batch: Mapping[str, torch.Tensor]) -> np.ndarray:
@@ -387,10 +163,10 @@ def fit(
     device = torch.device(device)
     model.to(device)
     if init_from is not None:
-        _load_init(model, init_from)
-    spec = _data_spec(dataset)
-    _check_compatible(model, spec)
-    resumed = _read_resume(resume, model) if resume is not None else None
+        load_init(model, init_from)
+    spec = data_spec(dataset)
+    check_compatible(model, spec)
+    resumed = read_resume(resume, model) if resume is not None else None
     if resumed is not None and checkpoint is None:
         checkpoint = resume
     with torch.no_grad():
@@ -423,7 +199,7 @@ def fit(
     history: list[dict[str, float]] = []
     n_updates, start_epoch = 0, 1
     if resumed is not None:
-        history, n_updates, start_epoch = _restore(
+        history, n_updates, start_epoch = restore(
             resumed, resume, model, optimizer, gen, plugins, settings, device
         )
     model.trained_on = spec if spec is not None else getattr(model, "trained_on", None)
@@ -515,15 +291,9 @@ def fit(
                 if dump_logs:
                     logger.dump(step=n_updates)
             if checkpoint is not None:
-                state = {
-                    "epoch": epoch,
-                    "n_updates": n_updates,
-                    "history": history,
-                    "settings": settings,
-                    "optimizer": optimizer.state_dict(),
-                    "rng": _rng_state(gen, device),
-                    "plugins": [_plugin_state(p) for p in plugins],
-                }
+                state = training_state(
+                    epoch, n_updates, history, settings, optimizer, gen, device, plugins
+                )
                 model.save(checkpoint, training_state=state)
                 saved = True
             if callback is not None and callback(epoch, metrics, model) is False:

@@ -68,7 +68,7 @@ def test_wheel_holds_envs_and_agents_inside_ccmbrl(wheel_names):
     assert "ccmbrl/envs/__init__.py" in wheel_names
     assert "ccmbrl/envs/renderers.py" in wheel_names
     assert "ccmbrl/agents/__init__.py" in wheel_names
-    assert "ccmbrl/data.py" in wheel_names
+    assert "ccmbrl/data/__init__.py" in wheel_names
 
 
 def test_wheel_has_no_top_level_envs_or_agents(wheel_names):

@@ -1,27 +1,30 @@
-"""The world-model interface every model in ccmbrl implements."""
+"""The world-model interface every model in ccmbrl implements.
+
+Also the model registry (:data:`MODELS`); the action conversions live in
+:mod:`ccmbrl.models.actions` and the file format of ``save`` / ``load`` in
+:mod:`ccmbrl.models.checkpoint`.
+"""
 
 from __future__ import annotations
 
 import json
 import os
-import pickle
-import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
 import gymnasium as gym
-import numpy as np
 import torch
 from torch import nn
 
-from ccmbrl._atomic import DIGEST, atomic_open, payload_digest
+# re-exported: planners, evaluators and tests import the action conversions from here
+from ccmbrl.models.actions import from_model_action, space_action_dim, to_model_action  # noqa: F401
+from ccmbrl.models.checkpoint import read_checkpoint, write_checkpoint
 
 #: Registered world-model classes by name (``"E2C"``, ``"AE"``, …), used by :meth:`WorldModel.load`
 #: and by anything that builds a model from a name (the agent, the CLI, the sweep).
 MODELS: dict[str, type[WorldModel]] = {}
 
-_FORMAT = "ccmbrl.world_model/1"
 _M = TypeVar("_M", bound="type[WorldModel]")
 
 
@@ -62,142 +65,6 @@ def _base_id(env: gym.Env) -> str | None:
         return base_env_id(env)
     except (TypeError, ValueError):
         return None
-
-
-def _checkpoint_path(path: str | os.PathLike) -> Path:
-    path = Path(path)
-    return path if path.suffix else path.with_suffix(".pt")
-
-
-def _is_agent_zip(path: Path) -> bool:
-    try:
-        with zipfile.ZipFile(path) as z:
-            names = set(z.namelist())
-    except (zipfile.BadZipFile, OSError):
-        return False
-    return "data" in names and "policy.pth" in names
-
-
-def read_checkpoint(path: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
-    """Read and verify a file written by :meth:`WorldModel.save`, without unpickling objects.
-
-    :param path: the file (``.pt`` is tried when ``path`` has no suffix and does not exist)
-    :return: ``(path, payload)``; the payload's checksum (when it has one) is verified
-    """
-    path = Path(path)
-    if not path.exists():
-        path = _checkpoint_path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no saved world model at {str(path)!r}: pass a path from save()")
-    if _is_agent_zip(path):
-        raise ValueError(
-            f"{str(path)!r} is an agent zip (MPCAgent.save / SB3), not a world-model file: load "
-            "it with MPCAgent.load(path) and use agent.world_model, or pass a file from "
-            "WorldModel.save"
-        )
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:
-        if "unsupported global" not in str(e).lower():  # not a pickled object: garbage
-            raise ValueError(
-                f"{str(path)!r} is not a readable world-model file (not a torch file, or damaged): "
-                "pass a file written by WorldModel.save"
-            ) from None
-        # (torch's message suggests weights_only=False: that would run code from the file)
-        raise ValueError(
-            f"{str(path)!r} is not a ccmbrl world-model file: it holds Python objects other than "
-            "tensors and plain values, which ccmbrl never unpickles; pass a file written by "
-            "WorldModel.save"
-        ) from None
-    except Exception as e:  # torch's zip reader, truncated files, …
-        detail = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-        if "weights_only" in detail:
-            detail = type(e).__name__
-        raise ValueError(
-            f"{str(path)!r} is not a readable world-model file ({detail}): it is damaged, "
-            "truncated or of another format; pass a file written by WorldModel.save"
-        ) from None
-    if not isinstance(payload, dict) or payload.get("format") != _FORMAT:
-        raise ValueError(
-            f"{str(path)!r} is not a ccmbrl world-model file written by save() (a torch file of "
-            "another kind): pass a file written by WorldModel.save"
-        )
-    missing = [k for k in ("class", "config", "state_dict") if k not in payload]
-    if missing or not isinstance(payload["state_dict"], dict):
-        raise ValueError(f"{str(path)!r} lacks {missing or ['state_dict']}: save the model again")
-    checksum = payload.pop("checksum", None)
-    if checksum is not None:  # files from before checksums load unverified
-        algo, _, want = str(checksum).partition(":")
-        got = payload_digest(payload) if algo == DIGEST else None
-        if got != want:
-            raise ValueError(
-                f"{str(path)!r} fails its checksum ({algo} of the stored weights and settings "
-                "differs): the file was modified or damaged; save or copy it again"
-            )
-    return path, payload
-
-
-def space_action_dim(space: gym.Space) -> int:
-    """Size of an action inside a model: the Box's flat size, or the number of Discrete choices.
-
-    :param space: the env's action space
-    :return: the model-side action size ``m``
-    """
-    if isinstance(space, gym.spaces.Box):
-        return int(np.prod(space.shape))
-    if isinstance(space, gym.spaces.Discrete):
-        return int(space.n)
-    raise TypeError(
-        f"action space {space!r} is not supported: "
-        "use a gymnasium.spaces.Box or Discrete action space"
-    )
-
-
-def to_model_action(
-    space: gym.Space, action: Any, device: torch.device | str = "cpu"
-) -> torch.Tensor:
-    """Env actions -> model actions: a Box scaled to [-1, 1], a Discrete one-hot.
-
-    :param space: the env's action space
-    :param action: env actions, shape ``(..., *space.shape)`` for a Box or ``(...)`` for Discrete
-    :param device: device of the returned tensor
-    :return: float32 tensor of shape ``(..., m)``
-    """
-    if isinstance(space, gym.spaces.Discrete):
-        a = torch.as_tensor(np.asarray(action) if not torch.is_tensor(action) else action)
-        a = a.to(device=device, dtype=torch.long) - int(space.start)
-        return nn.functional.one_hot(a, int(space.n)).to(torch.float32)
-    if isinstance(space, gym.spaces.Box):
-        a = torch.as_tensor(action, dtype=torch.float32, device=device)
-        low = torch.as_tensor(space.low, dtype=torch.float32, device=device).reshape(-1)
-        high = torch.as_tensor(space.high, dtype=torch.float32, device=device).reshape(-1)
-        a = a.reshape(*a.shape[: a.dim() - len(space.shape)], -1)
-        return (2.0 * (a - low) / (high - low) - 1.0).clamp(-1.0, 1.0)
-    raise TypeError(
-        f"action space {space!r} is not supported: "
-        "use a gymnasium.spaces.Box or Discrete action space"
-    )
-
-
-def from_model_action(space: gym.Space, action: torch.Tensor) -> np.ndarray:
-    """Model actions -> env actions: [-1, 1] rescaled to the Box, or the argmax for Discrete.
-
-    :param space: the env's action space
-    :param action: model actions of shape ``(..., m)``
-    :return: env actions as a numpy array
-    """
-    a = action.detach().cpu()
-    if isinstance(space, gym.spaces.Discrete):
-        return (a.argmax(-1) + int(space.start)).numpy().astype(np.int64)
-    if isinstance(space, gym.spaces.Box):
-        low = torch.as_tensor(space.low, dtype=torch.float32).reshape(-1)
-        high = torch.as_tensor(space.high, dtype=torch.float32).reshape(-1)
-        env_a = low + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (high - low)
-        return env_a.reshape(*a.shape[:-1], *space.shape).numpy().astype(space.dtype)
-    raise TypeError(
-        f"action space {space!r} is not supported: "
-        "use a gymnasium.spaces.Box or Discrete action space"
-    )
 
 
 class WorldModel(nn.Module):
@@ -484,21 +351,7 @@ class WorldModel(nn.Module):
                 f"{type(self).__name__} is not registered: decorate it with "
                 "ccmbrl.models.register_model so it can be loaded again"
             )
-        path = _checkpoint_path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        payload: dict[str, Any] = {
-            "format": _FORMAT,
-            "class": name,
-            "config": json.dumps(self.config()),
-            "trained_on": json.dumps(getattr(self, "trained_on", None)),
-            "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
-        }
-        if training_state is not None:
-            payload["training_state"] = dict(training_state)
-        payload["checksum"] = f"{DIGEST}:{payload_digest(payload)}"
-        with atomic_open(path, "wb") as f:
-            torch.save(payload, f)
-        return path
+        return write_checkpoint(path, self, name, training_state)
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: torch.device | str = "cpu") -> WorldModel:

@@ -1,0 +1,302 @@
+"""How :class:`~ccmbrl.agents.MPCAgent` is set up: which world model its ``policy`` argument
+names, the checks of its arguments, the facts it reads from a copy of its env (base id, default
+horizon, goal image), the planner's first plan and the replay buffer."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import weakref
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
+from torchrl.data import TensorDictReplayBuffer
+
+from ccmbrl.agents.buffer import add_dataset, make_replay_buffer
+from ccmbrl.agents.policy import MPCPolicy
+from ccmbrl.data import TransitionDataset
+from ccmbrl.envs import base_env_id, reset_to_state
+from ccmbrl.losses import ControllabilityLoss
+from ccmbrl.models import MODELS
+from ccmbrl.models.base import WorldModel
+from ccmbrl.tasks import TASKS
+
+#: The pixel world model ``MPCAgent(policy="auto")`` builds for image observations.
+DEFAULT_PIXEL_MODEL = "FrameAE"
+
+
+def resolve_policy(policy: Any) -> tuple[type[BasePolicy], type[WorldModel] | None, Any]:
+    """``policy`` argument -> (policy class, world-model class, world-model instance or None)."""
+    if isinstance(policy, WorldModel):
+        return MPCPolicy, type(policy), policy
+    if isinstance(policy, type) and issubclass(policy, WorldModel):
+        return MPCPolicy, policy, None
+    if isinstance(policy, type) and issubclass(policy, MPCPolicy):
+        return policy, None, None  # SB3's load() path: the world model comes from the saved data
+    if isinstance(policy, str):
+        if policy in ("MPCPolicy", "auto"):
+            return MPCPolicy, None, None  # "auto": chosen from the observation space at setup
+        by_lower = {name.lower(): cls for name, cls in MODELS.items()}
+        if policy.lower() in by_lower:
+            return MPCPolicy, by_lower[policy.lower()], None
+        raise ValueError(
+            f"policy={policy!r} is not a known world model: use one of {sorted(MODELS)}, "
+            "a WorldModel subclass, or a WorldModel instance"
+        )
+    raise TypeError(
+        f"policy={policy!r} is not supported: pass a world-model name ({sorted(MODELS)}), "
+        "a WorldModel subclass, or a WorldModel instance"
+    )
+
+
+def probe_env(env: VecEnv) -> tuple[gym.Env, bool]:
+    """A single env like the VecEnv's first one: a fresh copy from its spec when there is one.
+
+    :return: ``(env, is_copy)``; a copy must be closed by the caller
+    """
+    spec = env.get_attr("spec", indices=[0])[0]
+    if spec is not None:
+        # Monitor and other wrappers without recorded arguments cannot be re-made: drop them
+        for candidate in (spec, dataclasses.replace(spec, additional_wrappers=())):
+            try:
+                copy = gym.make(candidate)
+            except (ValueError, TypeError, gym.error.Error):
+                continue
+            if copy.observation_space == env.observation_space:
+                return copy, True
+            copy.close()
+    # VecEnv wrappers that change the observations (VecFrameStack, VecTransposeImage, ...): the
+    # goal image is rendered by the pixel env itself, so the agent must see its observations
+    inner, changed = env, []
+    while isinstance(inner, VecEnvWrapper):
+        if inner.observation_space != inner.venv.observation_space:
+            changed.append(type(inner).__name__)
+        inner = inner.venv
+    if changed:
+        own, seen = inner.observation_space, env.observation_space
+        frames = f"frames={seen.shape[0]}" if len(getattr(seen, "shape", ())) == 3 else "frames=N"
+        raise ValueError(
+            f"{' and '.join(changed)} changes the pixel env's observations from "
+            f"{getattr(own, 'shape', own)} to {getattr(seen, 'shape', seen)}; MPCAgent plans on "
+            "the pixel env's own observations (its goal image is rendered by that env): drop "
+            f"{changed[0]} and stack frames in the pixel env instead, e.g. "
+            f"gym.make(env_id, {frames}) or register_pixel_env(..., {frames})"
+        )
+    if isinstance(inner, DummyVecEnv):
+        return inner.envs[0], False
+    raise ValueError(
+        f"cannot build a copy of the envs of {type(inner).__name__}: they have no re-makeable "
+        "spec and live in other processes; register the env with gymnasium.register and pass "
+        "its id, or wrap it in a DummyVecEnv"
+    )
+
+
+def default_model_name(observation_space: spaces.Space) -> str:
+    """The world model ``MPCAgent(policy="auto")`` builds for an observation space.
+
+    :param observation_space: the env's observation space
+    :return: ``"MLP"`` for flat state observations ``(d,)``, the default pixel model for images
+    """
+    shape = getattr(observation_space, "shape", None) or ()
+    return "MLP" if len(shape) == 1 else DEFAULT_PIXEL_MODEL
+
+
+# -- arguments ---------------------------------------------------------------------------------
+def check_arguments(
+    *,
+    beta: Any,
+    learning_starts: Any,
+    train_freq: Any,
+    n_epochs: Any,
+    batch_size: Any,
+    buffer_size: Any,
+    horizon: Any,
+    goal_state: Any,
+) -> None:
+    """Refuse ``MPCAgent`` arguments out of range, with the fix in the message.
+
+    :param beta: controllability weight (a finite number >= 0)
+    :param learning_starts: random-action steps (an integer >= 0)
+    :param train_freq: env steps between refits (an integer >= 1)
+    :param n_epochs: epochs per refit (an integer >= 1, or ``None``)
+    :param batch_size: minibatch size (an integer >= 1, or ``None``)
+    :param buffer_size: replay buffer capacity (an integer >= 1)
+    :param horizon: planning horizon (a whole number >= 1, or ``None``)
+    :param goal_state: true state to steer to (a 1-D finite array, or ``None``)
+    """
+    if not (isinstance(beta, (int, float)) and np.isfinite(beta) and beta >= 0):
+        raise ValueError(f"beta={beta!r} must be a finite number >= 0 (0 disables the term)")
+    for name, value, low in (
+        ("learning_starts", learning_starts, 0),
+        ("train_freq", train_freq, 1),
+        ("n_epochs", 1 if n_epochs is None else n_epochs, 1),
+        ("batch_size", 1 if batch_size is None else batch_size, 1),
+        ("buffer_size", buffer_size, 1),
+    ):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+            raise ValueError(f"{name}={value!r} must be an integer >= {low}")
+    if horizon is not None and (
+        isinstance(horizon, (bool, np.bool_))
+        or not isinstance(horizon, (int, np.integer))
+        or horizon < 1
+    ):
+        raise ValueError(
+            f"horizon={horizon!r} must be a positive whole number of steps (e.g. horizon=10) "
+            "or None (the env's default)"
+        )
+    if goal_state is not None:
+        goal = np.asarray(goal_state)
+        if goal.dtype.kind not in "biuf" or goal.ndim != 1 or not np.isfinite(goal).all():
+            raise ValueError(
+                f"goal_state={goal_state!r} must be a 1-D array of finite numbers shaped like "
+                "info['state'] (e.g. [0.0, 0.0] for the pendulum upright at rest)"
+            )
+
+
+def with_controllability(beta: Any, plugins: Sequence[Any] | None) -> list[Any]:
+    """The agent's loss plugins: ``plugins`` plus a ``ControllabilityLoss(beta)`` unless they
+    have one (then ``beta`` must be 0).
+
+    :param beta: controllability weight
+    :param plugins: the user's plugins
+    :return: a new list of plugins
+    """
+    plugins = list(plugins or [])
+    has_controllability = any(isinstance(p, ControllabilityLoss) for p in plugins)
+    if has_controllability and float(beta) > 0:
+        raise ValueError(
+            f"beta={beta} and a ControllabilityLoss in plugins both set the regulariser: "
+            "pass one of them"
+        )
+    if not has_controllability:
+        # beta = 0 still logs controllability/* (measured without gradients)
+        plugins.append(ControllabilityLoss(beta=float(beta)))
+    return plugins
+
+
+def check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
+    """Refuse spaces the planners or the world models cannot handle.
+
+    :param observation_space: the env's observation space (a Box)
+    :param action_space: the env's action space (a Box or Discrete)
+    """
+    if not isinstance(action_space, (spaces.Box, spaces.Discrete)):
+        raise TypeError(
+            f"action space {action_space!r} is not supported by MPCAgent: planners handle "
+            "gymnasium.spaces.Box and Discrete actions"
+        )
+    if not isinstance(observation_space, spaces.Box):
+        raise TypeError(
+            f"observation space {observation_space!r} is not supported: MPCAgent needs "
+            "Box observations (images of a pixel env, or a flat state vector)"
+        )
+
+
+# -- the env's facts ---------------------------------------------------------------------------
+@dataclasses.dataclass
+class EnvFacts:
+    """What the agent reads from its env: the base env, the horizon and (maybe) the goal."""
+
+    #: Gymnasium id of the base env (e.g. ``"Pendulum-v1"``)
+    base_env_id: str
+    #: planning horizon in steps (the given one, else the task's default)
+    horizon: int
+    #: the true state to steer to (``None`` unless a goal was needed)
+    goal_state: np.ndarray | None
+    #: the pixel env's observation of ``goal_state`` (``None`` unless a goal was needed)
+    goal_obs: np.ndarray | None
+
+
+def env_facts(
+    probe: gym.Env,
+    *,
+    horizon: int | None,
+    goal_state: np.ndarray | None,
+    need_goal: bool,
+    seed: int | None,
+    obs_dtype: Any,
+) -> EnvFacts:
+    """Base id, default horizon and (for the quadratic objective) the goal observation of an env.
+
+    :param probe: a single env like the agent's (:func:`probe_env`); it is reset to the goal
+    :param horizon: the user's horizon, or ``None`` for the task's default
+    :param goal_state: the user's goal state, or ``None`` for the task's
+    :param need_goal: also render the goal observation
+    :param seed: seed of the reset to the goal
+    :param obs_dtype: dtype of the goal observation (the agent's observation space's)
+    :return: the facts
+    """
+    base = base_env_id(probe)
+    task = TASKS.get(base)
+    default_goal = None if task is None else task.goal()
+    if horizon is None:  # envs without a registered task: 10 steps
+        horizon = 10 if task is None else task.default_horizon(task.env_dt(probe))
+    if not need_goal:
+        return EnvFacts(base, horizon, goal_state, None)
+    if goal_state is None:
+        if default_goal is None:
+            raise ValueError(
+                f"no default goal state for {base!r}: pass goal_state=<the "
+                "true state to steer to> (shaped like info['state'])"
+            )
+        goal_state = np.asarray(default_goal, dtype=np.float64)
+    try:
+        obs, _ = reset_to_state(probe, goal_state, seed=seed)
+    except TypeError as err:
+        raise ValueError(
+            f"objective='quadratic' needs a goal observation, which only a pixel env can "
+            f"render ({err}): use objective='return' with a reward-head model (e.g. "
+            "'MLP') on a state env"
+        ) from err
+    return EnvFacts(base, horizon, goal_state, np.asarray(obs, dtype=obs_dtype).copy())
+
+
+# -- planner and buffer ------------------------------------------------------------------------
+def check_planner(policy: MPCPolicy, planner: str, action_space: spaces.Space) -> None:
+    """Plan once from the goal latent so an unsupported action space fails here, clearly.
+
+    :param policy: the agent's policy (world model, planner, cost)
+    :param planner: the planner's name, for the message
+    :param action_space: the env's action space
+    """
+    z = policy.goal_latent.unsqueeze(0)
+    cost = policy.cost  # outside the try: a bad cost_Q / cost_R is the cost's error
+    try:
+        policy.planner.plan(policy.world_model, z, cost, action_space)
+    except (TypeError, ValueError, NotImplementedError) as err:
+        raise TypeError(
+            f"planner {planner!r} cannot plan for the action space {action_space}: "
+            f"{err}. Choose another planner (e.g. 'cem') or env"
+        ) from err
+    policy.reseed()
+
+
+def setup_buffer(
+    owner: Any,
+    buffer_size: int,
+    batch_size: int,
+    dataset: TransitionDataset | None,
+    observation_space: spaces.Box,
+    action_space: spaces.Space,
+) -> tuple[TensorDictReplayBuffer, str, weakref.finalize]:
+    """The agent's replay buffer, seeded with ``dataset``; its files go with ``owner``.
+
+    :param owner: the agent (its memmap folder is removed when it is collected, or at exit)
+    :param buffer_size: capacity in transitions
+    :param batch_size: the buffer's default sample size
+    :param dataset: offline transitions to copy in first, or ``None``
+    :param observation_space: the agent's observation space
+    :param action_space: the agent's action space
+    :return: ``(buffer, folder, cleanup)``
+    """
+    buffer, folder = make_replay_buffer(buffer_size, batch_size)
+    # Remove the memmap files with the agent (or at interpreter exit).
+    cleanup = weakref.finalize(owner, shutil.rmtree, folder, True)
+    if dataset is not None:
+        add_dataset(buffer, dataset, observation_space, action_space)
+    return buffer, folder, cleanup

@@ -1,0 +1,220 @@
+"""The in-memory :class:`TransitionDataset`: transitions as torch tensors in a TensorDict.
+
+Saving and loading are methods here; the on-disk format they use is :mod:`ccmbrl.data.storage`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+import ccmbrl
+from ccmbrl.data.spaces import space_from_json, space_to_json
+from ccmbrl.data.storage import (
+    _REQUIRED,
+    FORMAT,
+    FORMAT_VERSION,
+    HEADER_NAME,
+    _fail,
+    read_dataset,
+    write_dataset,
+)
+
+
+class TransitionDataset:
+    """Transitions ``(obs, action, next_obs)`` with true states, backed by a TensorDict.
+
+    Fields (torch tensors, first dimension N): ``obs`` and ``next_obs`` uint8 ``(N, F, H, W)``;
+    ``action`` the raw env actions (float32 ``(N, *shape)`` for Box, int64 ``(N,)`` for
+    Discrete); ``state``, ``next_state`` float64 ``(N, d)``; ``reward`` float32 ``(N,)``;
+    ``terminated`` bool ``(N,)``. Optional fields are ``None`` when absent.
+
+    :param td: the backing TensorDict with ``batch_size=[N]``
+    :param observation_space: the pixel env's observation space
+    :param action_space: the env's action space
+    :param env_id: the Gymnasium id the data came from, if known
+    :param meta: free-form JSON-able metadata (sampler, seed, ...)
+    """
+
+    def __init__(
+        self,
+        td: TensorDict,
+        *,
+        observation_space: gym.Space,
+        action_space: gym.Space,
+        env_id: str | None = None,
+        meta: dict[str, Any] | None = None,
+    ) -> None:
+        if not isinstance(td, TensorDict) or len(td.batch_size) != 1:
+            raise TypeError(f"td={td!r} must be a TensorDict with a 1-D batch_size [N]")
+        missing = [k for k in _REQUIRED if k not in td]
+        if missing:
+            raise ValueError(f"the TensorDict lacks {missing}: give obs, action and next_obs")
+        self._td = td
+        self.observation_space = observation_space
+        self.action_space = action_space
+        self.env_id = env_id
+        self.meta = dict(meta or {})
+
+    @classmethod
+    def from_tensors(
+        cls,
+        *,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        next_obs: torch.Tensor,
+        observation_space: gym.Space,
+        action_space: gym.Space,
+        state: torch.Tensor | None = None,
+        next_state: torch.Tensor | None = None,
+        reward: torch.Tensor | None = None,
+        terminated: torch.Tensor | None = None,
+        env_id: str | None = None,
+        meta: dict[str, Any] | None = None,
+    ) -> TransitionDataset:
+        """Wrap tensors (or numpy arrays, or memory-mapped tensors) without copying them.
+
+        :param obs: uint8 ``(N, F, H, W)``
+        :param action: raw env actions, first dimension N
+        :param next_obs: uint8 ``(N, F, H, W)``
+        :param observation_space: the pixel env's observation space
+        :param action_space: the env's action space
+        :param state: true states ``(N, d)`` (optional)
+        :param next_state: true next states ``(N, d)`` (optional)
+        :param reward: rewards ``(N,)`` (optional)
+        :param terminated: termination flags ``(N,)`` (optional)
+        :param env_id: the Gymnasium id, if known
+        :param meta: free-form JSON-able metadata
+        :return: the dataset
+        """
+        given = dict(
+            obs=obs,
+            action=action,
+            next_obs=next_obs,
+            state=state,
+            next_state=next_state,
+            reward=reward,
+            terminated=terminated,
+        )
+        tensors = {k: torch.as_tensor(v) for k, v in given.items() if v is not None}
+        n = {k: v.shape[0] if v.dim() else None for k, v in tensors.items()}
+        if len(set(n.values())) != 1 or None in n.values():
+            raise ValueError(f"every field needs the same first dimension N, got {n}")
+        td = TensorDict(tensors, batch_size=[next(iter(n.values()))])
+        return cls(
+            td,
+            observation_space=observation_space,
+            action_space=action_space,
+            env_id=env_id,
+            meta=meta,
+        )
+
+    # -- fields ------------------------------------------------------------------------------
+    @property
+    def td(self) -> TensorDict:
+        """The backing TensorDict (memory-mapped after :meth:`load`)."""
+        return self._td
+
+    def _get(self, key: str) -> torch.Tensor | None:
+        return self._td.get(key, None)
+
+    obs = property(lambda self: self._get("obs"), doc="uint8 (N, F, H, W) observations")
+    action = property(lambda self: self._get("action"), doc="raw env actions, first dim N")
+    next_obs = property(lambda self: self._get("next_obs"), doc="uint8 (N, F, H, W) next obs")
+    state = property(lambda self: self._get("state"), doc="float64 (N, d) true states")
+    next_state = property(lambda self: self._get("next_state"), doc="float64 (N, d) next states")
+    reward = property(lambda self: self._get("reward"), doc="float32 (N,) rewards")
+    terminated = property(lambda self: self._get("terminated"), doc="bool (N,) terminations")
+
+    def __len__(self) -> int:
+        return int(self._td.batch_size[0])
+
+    def __getitem__(self, index: Any) -> TransitionDataset | TensorDict:
+        """``ds[i:j]`` / ``ds[index_tensor]`` → a dataset; ``ds[i]`` → one row as a TensorDict."""
+        if isinstance(index, (int, np.integer)):
+            return self._td[int(index)]
+        return TransitionDataset(
+            self._td[index],
+            observation_space=self.observation_space,
+            action_space=self.action_space,
+            env_id=self.env_id,
+            meta=self.meta,
+        )
+
+    def __repr__(self) -> str:
+        fields = ", ".join(f"{k}={tuple(v.shape)}" for k, v in self._td.items())
+        return f"TransitionDataset(n={len(self)}, env_id={self.env_id!r}, {fields})"
+
+    # -- persistence -------------------------------------------------------------------------
+    def _header(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "ccmbrl_version": ccmbrl.__version__,
+            "env_id": self.env_id,
+            "n": len(self),
+            "observation_space": space_to_json(self.observation_space),
+            "action_space": space_to_json(self.action_space),
+            "sampler": self.meta.get("sampler"),
+            "seed": self.meta.get("seed"),
+            "meta": self.meta,
+            "arrays": {
+                k: {"shape": list(v.shape), "dtype": str(v.dtype).removeprefix("torch.")}
+                for k, v in self._td.items()
+            },
+        }
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the dataset to the directory ``path``; a reader never sees it missing or half-done.
+
+        The arrays go to a new version folder ``path/v-<pid>-<random>/`` (one raw
+        ``<key>.memmap`` file each, flushed to disk), then the JSON header
+        ``path/ccmbrl_dataset.json`` — which names that folder and holds a BLAKE2b checksum of
+        every array — is replaced atomically, and only then is the previous version removed. So
+        a concurrent :meth:`load` gets the old or the new dataset, and a killed ``save`` leaves
+        the previous one intact; leftovers of killed writers are removed by the next ``save``.
+        A new ``path`` is built under a temporary name and renamed into place. An existing
+        dataset at ``path`` is replaced; anything else there is refused.
+
+        :param path: target directory
+        :return: the directory written
+        """
+        return write_dataset(Path(path), self._header(), self._td)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, *, verify: bool = True) -> TransitionDataset:
+        """Map a saved dataset back from disk (it stays memory-mapped, not read into RAM).
+
+        Nothing is unpickled: only the arrays the JSON header names are mapped, as raw bytes of
+        the header's dtype and shape; any other entry in the folder (a pickle, an extra file) is
+        refused, as is a dtype, shape or name the header may not give. With ``verify`` every
+        array's BLAKE2b checksum is compared to the header's (a flipped byte is caught).
+
+        :param path: a directory written by :meth:`save`
+        :param verify: check the arrays' checksums (reads each file once: about 0.2 s per 100 MB
+            on 2 cores)
+        :return: the dataset
+        """
+        path = Path(path)
+        td, header = read_dataset(path, verify=verify)
+        try:
+            observation_space = space_from_json(header["observation_space"])
+            action_space = space_from_json(header["action_space"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise _fail(path / HEADER_NAME, f"has a damaged space ({e!r}): save it again") from None
+        env_id, meta = header.get("env_id"), header.get("meta") or {}
+        if not (env_id is None or isinstance(env_id, str)) or not isinstance(meta, dict):
+            raise _fail(path / HEADER_NAME, "has a damaged env_id or meta: save it again")
+        return cls(
+            td,
+            observation_space=observation_space,
+            action_space=action_space,
+            env_id=env_id,
+            meta=meta,
+        )
