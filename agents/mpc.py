@@ -41,6 +41,7 @@ from ccmbrl.agents._setup import (  # noqa: F401  (DEFAULT_PIXEL_MODEL: importab
     with_controllability,
 )
 from ccmbrl.agents.buffer import as_dataset, step_transitions
+from ccmbrl.agents.exploration import ColoredActionSampler, check_exploration_beta
 from ccmbrl.agents.policy import MPCPolicy
 from ccmbrl.data import TransitionDataset
 from ccmbrl.models import MODELS
@@ -81,6 +82,10 @@ class MPCAgent(BaseAlgorithm):
     :param learning_rate: world-model learning rate (a float or a schedule of progress
         remaining); ``None``: the model's recipe (:func:`ccmbrl.recipes.recipe`)
     :param learning_starts: random-action steps before the first fit and MPC
+    :param exploration_beta: colour of those random actions over time (1/f^β noise,
+        :class:`~ccmbrl.agents.exploration.ColoredActionSampler`): 0 is ``action_space.sample()``
+        (white), 1 pink (default: on MountainCarContinuous-v0 white random actions never reach
+        the flag and the agent never leaves the valley; pink ones do)
     :param train_freq: env steps between refits of the world model
     :param n_epochs: epochs over the replay buffer per refit; ``None``: the model's recipe
     :param batch_size: minibatch size of ``fit``; ``None``: the model's recipe
@@ -114,6 +119,7 @@ class MPCAgent(BaseAlgorithm):
         goal_state: np.ndarray | None = None,
         learning_rate: float | Schedule | None = None,
         learning_starts: int = 400,
+        exploration_beta: float = 1.0,
         train_freq: int = 200,
         n_epochs: int | None = None,
         batch_size: int | None = None,
@@ -165,6 +171,8 @@ class MPCAgent(BaseAlgorithm):
         self.goal_obs: np.ndarray | None = None
         self.base_env_id: str | None = None
         self.learning_starts = int(learning_starts)
+        self.exploration_beta = check_exploration_beta(exploration_beta)
+        self._explorer: ColoredActionSampler | None = None
         self.train_freq = int(train_freq)
         self.n_epochs = None if n_epochs is None else int(n_epochs)
         self.batch_size = None if batch_size is None else int(batch_size)
@@ -291,6 +299,7 @@ class MPCAgent(BaseAlgorithm):
             "_seed_dataset",
             "_buffer_dir",
             "_buffer_cleanup",
+            "_explorer",
         ]
 
     # -- training ------------------------------------------------------------------------------
@@ -308,6 +317,7 @@ class MPCAgent(BaseAlgorithm):
             epochs=self.n_epochs,
             batch_size=self.batch_size,
             lr=lr,
+            refit=self._n_updates > 0,
             seed=None if self.seed is None else self.seed + self._n_updates,
             device=str(self.device),
             progress_bar=self.verbose >= 2,
@@ -389,7 +399,11 @@ class MPCAgent(BaseAlgorithm):
                 rollout_open = True
 
             if self.num_timesteps < self.learning_starts:
-                actions = np.array([self.action_space.sample() for _ in range(env.num_envs)])
+                if self._explorer is None or self._explorer.n_envs != env.num_envs:
+                    self._explorer = ColoredActionSampler(
+                        self.action_space, self.exploration_beta, env.num_envs, self.seed
+                    )
+                actions = self._explorer.sample()
             else:
                 actions, _ = self.predict(
                     self._last_obs, episode_start=self._last_episode_starts, deterministic=False

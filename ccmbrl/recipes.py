@@ -40,6 +40,7 @@ def train_model(
     batch_size: int | None = None,
     lr: float | None = None,
     dynamics_epochs: int | None = None,
+    refit: bool = False,
     seed: int | None = None,
     progress_bar: bool = False,
     **fit_kwargs: Any,
@@ -54,12 +55,18 @@ def train_model(
     :param batch_size: its batch size
     :param lr: its learning rate
     :param dynamics_epochs: epochs of the decoupled dynamics refit (decoupled models only)
+    :param refit: the model is already trained and this continues it on a grown dataset (the
+        agent's refits): the recipe's ``refit_epochs`` / ``refit_dynamics_epochs`` apply where
+        it has them (a warm-started autoencoder needs a few passes, not its first fit's 15)
     :param seed: seed of every fit
     :param progress_bar: show progress bars
     :param fit_kwargs: further :func:`ccmbrl.training.fit` arguments (``tensorboard_log``, …)
     :return: the main fit's history, followed by the refit's (prefixed ``dynamics/``)
     """
     r = recipe(model)
+    if refit:
+        r["epochs"] = r.get("refit_epochs", r["epochs"])
+        r["dynamics_epochs"] = r.get("refit_dynamics_epochs", r.get("dynamics_epochs", 30))
     decoupled = hasattr(model, "fit_dynamics")
     history = training.fit(
         model,

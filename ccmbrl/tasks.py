@@ -8,11 +8,13 @@ keeping its own table. Adding an env is a renderer, a state sampler and one :fun
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 __all__ = ["TASKS", "Task", "get_task", "register_task"]
 
@@ -35,6 +37,13 @@ class Task:
     :param strip_start: start state of the prediction strips (paper figures 3–4)
     :param terminates: the env terminates (models need a termination head to plan on return)
     :param pixel_model_kwargs: constructor arguments of the default pixel model for this env
+    :param reward_fn: the env's reward as a function of a step on *state observations*,
+        ``reward_fn(obs, action, next_obs) -> reward`` (torch, any leading shape, model-space
+        actions: a Box scaled to [-1, 1]), as mbrl-lib's ``reward_fns``. Registered only where a
+        learned reward head cannot work: a sparse reward that random exploration never sees
+        (MountainCar's flag). State models plan on it instead of a head (``MLP(known_reward=)``)
+    :param termination_fn: the env's termination on state observations,
+        ``termination_fn(obs, action, next_obs) -> bool tensor``, beside ``reward_fn``
     """
 
     base_id: str
@@ -49,6 +58,8 @@ class Task:
     strip_start: tuple[float, ...] | None = None
     terminates: bool = False
     pixel_model_kwargs: dict[str, Any] = field(default_factory=dict)
+    reward_fn: Callable[..., torch.Tensor] | None = None
+    termination_fn: Callable[..., torch.Tensor] | None = None
 
     def default_horizon(self, dt: float | None = None) -> int:
         """A planning horizon that can solve the task: ``ceil(lookahead_s / dt)`` steps.
@@ -155,14 +166,31 @@ register_task(
         pixel_model_kwargs={"position_dim": 4, "circle": False},
     )
 )
+
+
+def _mountain_car_flag(obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> Any:
+    # Gymnasium's MountainCarContinuous-v0: at the flag, moving right
+    return (next_obs[..., 0] >= 0.45) & (next_obs[..., 1] >= 0.0)
+
+
+def _mountain_car_reward(obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> Any:
+    # +100 at the flag, −0.1 a² per step (the env's action space is already [-1, 1])
+    flag = _mountain_car_flag(obs, action, next_obs).to(next_obs.dtype)
+    return 100.0 * flag - 0.1 * action.to(next_obs.dtype).pow(2).sum(-1)
+
+
 register_task(
     Task(
         "MountainCarContinuous-v0",
         goal_state=(0.45, 0.0),
         default_dt=None,
-        horizon=30,
+        # from rest in the valley the flag is 66 steps away at full torque (bang-bang search on
+        # the env's own step): a plan must be this long to see the reward at all
+        horizon=80,
         terminates=True,
         pixel_model_kwargs={"position_dim": 1, "circle": False},
+        reward_fn=_mountain_car_reward,
+        termination_fn=_mountain_car_flag,
     )
 )
 register_task(

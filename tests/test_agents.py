@@ -335,8 +335,12 @@ def test_mlp_agent_on_state_envs(env_id: str) -> None:
         if env.action_space.shape
         else int(action)
     )
-    # the termination head follows the task's facts
-    assert agent.world_model.with_termination == (env_id != "Pendulum-v1")
+    # termination (a head, or the task's known flag) follows the task's facts
+    model = agent.world_model
+    z = torch.as_tensor(obs, dtype=torch.float32)[None]
+    a = torch.zeros(1, model.action_dim)
+    assert (model.continuation(z, a, z) is not None) == (env_id != "Pendulum-v1")
+    assert (model.known_reward is not None) == (env_id == "MountainCarContinuous-v0")
 
 
 def test_quadratic_objective_needs_a_pixel_env() -> None:

@@ -193,6 +193,37 @@ def test_mlp_save_load_roundtrip(tmp_path):
     torch.testing.assert_close(loaded.reward(z, a, z), model.reward(z, a, z))
 
 
+def test_mlp_head_hidden_sets_the_heads_width_only():
+    model = MLP((3,), 1, hidden=32, head_hidden=8, termination=True)
+    assert model.dynamics[0].out_features == 32
+    assert model.reward_head[0].out_features == 8
+    assert model.termination_head[0].out_features == 8
+    assert model.config()["head_hidden"] == 8
+    with pytest.raises(ValueError, match="head_hidden"):
+        MLP((3,), 1, head_hidden=0)
+
+
+def test_mlp_known_reward_plans_on_the_tasks_reward_and_flag(tmp_path):
+    env = gym.make("MountainCarContinuous-v0")
+    model = MLP.for_env(env)
+    assert model.known_reward == "MountainCarContinuous-v0"
+    assert model.has_reward and not hasattr(model, "reward_head")
+    z = torch.tensor([[0.40, 0.01], [0.44, 0.02], [0.0, 0.0]])
+    z_next = torch.tensor([[0.46, 0.02], [0.46, -0.01], [0.0, 0.0]])
+    a = torch.tensor([[1.0], [0.5], [0.0]])
+    # at the flag moving right: +100 − 0.1 a², terminated; at the flag moving left: not
+    torch.testing.assert_close(model.reward(z, a, z_next), torch.tensor([99.9, -0.025, 0.0]))
+    torch.testing.assert_close(model.continuation(z, a, z_next), torch.tensor([0.0, 1.0, 1.0]))
+    assert (
+        "train/reward_mse"
+        not in model.loss({"obs": z, "action": a, "next_obs": z_next, "reward": torch.zeros(3)})[1]
+    )
+    loaded = WorldModel.load(model.save(tmp_path / "mc"))
+    torch.testing.assert_close(loaded.reward(z, a, z_next), model.reward(z, a, z_next))
+    with pytest.raises(ValueError, match="no reward_fn"):
+        MLP((3,), 1, known_reward="Pendulum-v1")
+
+
 # -- FrameAE ------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def pixel_data():
@@ -235,6 +266,17 @@ def test_frame_ae_fit_and_fit_dynamics(pixel_data, tmp_path):
     assert model.reward(z, a, z).shape == (4,)
     loaded = WorldModel.load(model.save(tmp_path / "f"))
     torch.testing.assert_close(loaded.encode(ds.obs[:4]).mean, z)
+
+
+def test_frame_ae_inner_defaults_are_stored_merged(pixel_data):
+    env, _ = pixel_data
+    model = FrameAE.for_env(env, dynamics_kwargs={"hidden": 16})
+    kw = model.config()["dynamics_kwargs"]
+    assert kw["hidden"] == 16
+    for key, value in FrameAE.dynamics_defaults.items():
+        assert kw[key] == value
+    assert model.dynamics.activation == FrameAE.dynamics_defaults["activation"]
+    assert model.dynamics.reward_head[0].out_features == FrameAE.dynamics_defaults["head_hidden"]
 
 
 def test_frame_ae_bad_arguments():

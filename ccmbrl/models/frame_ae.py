@@ -92,14 +92,30 @@ class FrameAE(WorldModel):
     :param downsample: average-pool each frame by this factor before encoding, and reconstruct
         the pooled frame (2: 48×48 → 24×24, 4× less compute; the rod is still several pixels)
     :param dynamics_kwargs: keyword arguments of the inner :class:`~ccmbrl.models.MLP`
-        (``hidden``, ``layers``, ``ensemble``, ``termination``, ...)
+        (``hidden``, ``layers``, ``ensemble``, ``termination``, ...), over
+        :attr:`dynamics_defaults`
     :param keypoint_temperature: initial softmax temperature of the keypoint encoder
     """
 
     #: The recipe of :func:`ccmbrl.recipes.train_model`: 15 epochs of the autoencoder, then 60
     #: epochs of the inner dynamics on the frozen latents (measured on the pendulum swing-up,
     #: docs/why-control.md).
-    train_defaults = {"epochs": 15, "batch_size": 128, "lr": 1e-3, "dynamics_epochs": 60}
+    #: The agent's refits continue the trained model on the grown replay buffer: 3 passes of the
+    #: autoencoder and 20 of the dynamics (the first fit's 15 and 60 on every refit would cost
+    #: more than SAC's whole run).
+    train_defaults = {
+        "epochs": 15,
+        "batch_size": 128,
+        "lr": 1e-3,
+        "dynamics_epochs": 60,
+        "refit_epochs": 3,
+        "refit_dynamics_epochs": 20,
+    }
+
+    #: The inner dynamics' defaults (measured on two encoders, docs/why-control.md): ReLU plans
+    #: better on keypoint codes than SiLU (swing-up 0.55 → 0.64 and 0.36 → 0.52) and is cheaper;
+    #: a 64-wide reward head costs nothing in time-in-goal and a quarter of the head's time.
+    dynamics_defaults: dict[str, Any] = {"activation": "relu", "head_hidden": 64}
 
     def __init__(
         self,
@@ -135,7 +151,8 @@ class FrameAE(WorldModel):
             raise ValueError(f"velocity_scale={velocity_scale!r} must be > 0")
         self.position_dim, self.circle = k, bool(circle)
         self.velocity_scale, self.hidden = float(velocity_scale), int(hidden)
-        self.dynamics_kwargs = dict(dynamics_kwargs or {})
+        # stored merged, so a saved model rebuilds the same inner network if the defaults move
+        self.dynamics_kwargs = {**self.dynamics_defaults, **(dynamics_kwargs or {})}
         self.keypoint_temperature = float(keypoint_temperature)
         self.downsample = int(downsample)
         if self.downsample < 1 or obs_shape[1] % self.downsample or obs_shape[2] % self.downsample:

@@ -77,13 +77,20 @@ class MLP(WorldModel):
     :param obs_shape: ``(d,)`` observation shape
     :param action_dim: model-side action size ``m``
     :param latent_dim: must equal ``d`` when given (the latent is the observation)
-    :param hidden: width of the hidden layers
+    :param hidden: width of the dynamics network's hidden layers
     :param layers: hidden layers per network
+    :param head_hidden: width of the reward and termination heads' hidden layers (``None``:
+        ``hidden``); planning evaluates the heads on every candidate, so a narrow head is cheap
     :param ensemble: number of dynamics members
     :param activation: hidden activation
     :param reward: learn a reward head
     :param termination: learn a termination head (for envs that terminate, e.g. CartPole)
     :param reward_weight: weight of the (normalised) reward loss
+    :param known_reward: a base env id whose :class:`ccmbrl.tasks.Task` supplies the reward and
+        termination of a step (``reward_fn``, ``termination_fn``): plan on those instead of
+        learned heads (no heads are built). :meth:`task_defaults` sets it where the task has
+        them (MountainCar: its +100 flag is never in random-exploration data, so a head learns
+        ``−0.1 a²`` and the planner never leaves the valley)
     """
 
     #: The recipe of :func:`ccmbrl.recipes.train_model` (measured on the pendulum: 100 epochs of
@@ -100,11 +107,13 @@ class MLP(WorldModel):
         *,
         hidden: int = 128,
         layers: int = 2,
+        head_hidden: int | None = None,
         ensemble: int = 1,
         activation: str = "silu",
         reward: bool = True,
         termination: bool = False,
         reward_weight: float = 1.0,
+        known_reward: str | None = None,
     ) -> None:
         obs_shape = tuple(int(s) for s in obs_shape)
         if len(obs_shape) != 1:
@@ -116,21 +125,44 @@ class MLP(WorldModel):
         if latent_dim is not None and int(latent_dim) != d:
             raise ValueError(f"latent_dim={latent_dim} must equal the observation size {d}")
         super().__init__(obs_shape, action_dim, d)
-        for name, value in (("hidden", hidden), ("layers", layers), ("ensemble", ensemble)):
+        head_hidden = hidden if head_hidden is None else head_hidden
+        for name, value in (
+            ("hidden", hidden),
+            ("layers", layers),
+            ("head_hidden", head_hidden),
+            ("ensemble", ensemble),
+        ):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name}={value!r} must be a positive integer")
         if not float(reward_weight) >= 0.0:
             raise ValueError(f"reward_weight={reward_weight!r} must be >= 0")
         self.hidden, self.layers, self.ensemble = int(hidden), int(layers), int(ensemble)
+        self.head_hidden = int(head_hidden)
         self.activation = activation
         self.with_reward, self.with_termination = bool(reward), bool(termination)
         self.reward_weight = float(reward_weight)
+        self.known_reward = known_reward
+        self._task_fns = None
+        if known_reward is not None:
+            from ccmbrl.tasks import get_task
+
+            task = get_task(known_reward)
+            if task.reward_fn is None:
+                raise ValueError(
+                    f"known_reward={known_reward!r}: that task has no reward_fn; pass "
+                    "known_reward=None to learn a reward head"
+                )
+            self._task_fns = (task.reward_fn, task.termination_fn)
+            # the known functions replace the heads
+            self.with_reward = False
+            self.with_termination = False
         m = self.action_dim
         self.dynamics = mlp([d + m, *[self.hidden] * self.layers, d], activation, self.ensemble)
         if self.with_reward:
-            self.reward_head = mlp([2 * d + m, *[self.hidden] * self.layers, 1], activation)
+            self.reward_head = mlp([2 * d + m, *[self.head_hidden] * self.layers, 1], activation)
         if self.with_termination:
-            self.termination_head = mlp([2 * d + m, *[self.hidden] * self.layers, 1], activation)
+            head = [2 * d + m, *[self.head_hidden] * self.layers, 1]
+            self.termination_head = mlp(head, activation)
         for name in ("obs_mean", "delta_mean", "reward_mean"):
             self.register_buffer(name, torch.zeros(d if "reward" not in name else ()))
         for name in ("obs_std", "delta_std", "reward_std"):
@@ -138,8 +170,8 @@ class MLP(WorldModel):
 
     @property
     def has_reward(self) -> bool:  # type: ignore[override]
-        """Whether the model has a reward head."""
-        return self.with_reward
+        """Whether the model predicts rewards (a head, or the task's known reward)."""
+        return self.with_reward or self._task_fns is not None
 
     # -- construction ------------------------------------------------------------------------
     @classmethod
@@ -147,9 +179,13 @@ class MLP(WorldModel):
         """A termination head for envs that terminate.
 
         :param task: the env's :class:`ccmbrl.tasks.Task` or ``None``
-        :return: ``{"termination": task.terminates}``
+        :return: ``{"termination": task.terminates}``, plus ``known_reward`` where the task
+            has a ``reward_fn``
         """
-        return {} if task is None else {"termination": bool(task.terminates)}
+        if task is None:
+            return {}
+        known = {} if task.reward_fn is None else {"known_reward": task.base_id}
+        return {"termination": bool(task.terminates), **known}
 
     def config(self) -> dict[str, Any]:
         """JSON-serialisable constructor arguments."""
@@ -157,11 +193,13 @@ class MLP(WorldModel):
             **super().config(),
             "hidden": self.hidden,
             "layers": self.layers,
+            "head_hidden": self.head_hidden,
             "ensemble": self.ensemble,
             "activation": self.activation,
             "reward": self.with_reward,
             "termination": self.with_termination,
             "reward_weight": self.reward_weight,
+            "known_reward": self.known_reward,
         }
 
     # -- the interface -----------------------------------------------------------------------
@@ -232,6 +270,8 @@ class MLP(WorldModel):
         :param z_next: next latents ``(..., d)``
         :return: rewards
         """
+        if self._task_fns is not None:
+            return self._task_fns[0](z, a, z_next).to(z_next.dtype)
         if not self.with_reward:
             return super().reward(z, a, z_next)
         out = self.reward_head(self._head_input(z, a, z_next))[..., 0]
@@ -247,6 +287,8 @@ class MLP(WorldModel):
         :param z_next: next latents ``(..., d)``
         :return: probabilities ``(...)``
         """
+        if self._task_fns is not None and self._task_fns[1] is not None:
+            return 1.0 - self._task_fns[1](z, a, z_next).to(z_next.dtype)
         if not self.with_termination:
             return None
         return torch.sigmoid(-self.termination_head(self._head_input(z, a, z_next))[..., 0])
