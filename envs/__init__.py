@@ -7,7 +7,6 @@ Importing this package (``import ccmbrl`` does) registers ``ccmbrl/PixelPendulum
 
 from ccmbrl.envs.registration import (
     BUILTIN_PIXEL_ENVS,
-    DT_ATTRIBUTES,
     make_pixel_env,
     register_pixel_env,
 )
@@ -26,7 +25,6 @@ from ccmbrl.envs.wrappers import PixelObservation, base_env_id, find_pixel_wrapp
 
 __all__ = [
     "BUILTIN_PIXEL_ENVS",
-    "DT_ATTRIBUTES",
     "RENDERERS",
     "AcrobotRenderer",
     "CartPoleRenderer",

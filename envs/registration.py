@@ -12,8 +12,10 @@ import numpy as np
 from ccmbrl.envs.renderers import get_renderer
 from ccmbrl.envs.wrappers import PixelObservation, _check_frames, _check_image_size
 
-# Where each base env keeps its integration step, so ``dt=`` is one argument away.
-DT_ATTRIBUTES: dict[str, str] = {"Pendulum-v1": "dt", "CartPole-v1": "tau", "Acrobot-v1": "dt"}
+# The names classic-control envs give their integration step (Pendulum and Acrobot ``dt``,
+# CartPole ``tau``); the env itself says which it has, so no per-env table lives here (the
+# tasks keep the facts about envs, ccmbrl.tasks.Task.dt_attribute).
+_DT_NAMES = ("dt", "tau")
 
 
 def make_pixel_env(
@@ -48,11 +50,14 @@ def make_pixel_env(
     )
     base = gym.make(spec, render_mode=render_mode, **kwargs)
     if dt is not None:
-        attr = DT_ATTRIBUTES.get(base_env_id)
+        attr = next(
+            (a for a in _DT_NAMES if isinstance(getattr(base.unwrapped, a, None), (int, float))),
+            None,
+        )
         if attr is None:
             raise ValueError(
-                f"dt={dt!r} is not supported for {base_env_id!r}: dt= works for "
-                f"{sorted(DT_ATTRIBUTES)}; leave dt out for this env"
+                f"dt={dt!r} is not supported for {base_env_id!r}: it has no integration-step "
+                f"attribute ({' or '.join(_DT_NAMES)}); leave dt out for this env"
             )
         if not np.isfinite(dt) or dt <= 0:
             raise ValueError(f"dt={dt!r} must be a positive number of seconds, e.g. dt=0.1")
