@@ -24,9 +24,9 @@ import numpy as np
 import torch
 from stable_baselines3.common.save_util import recursive_setattr
 from stable_baselines3.common.utils import check_for_correct_spaces
-from stable_baselines3.common.vec_env import VecEnv
 
 from ccmbrl._atomic import atomic_path
+from ccmbrl.agents._setup import env_base_id
 from ccmbrl.data import space_from_json, space_to_json
 from ccmbrl.losses import ControllabilityLoss
 from ccmbrl.models.base import MODELS, WorldModel
@@ -234,34 +234,6 @@ def save_agent(agent: Any, sb3_save: Any, path: Any, exclude: Any, include: Any)
 
 
 # -- env checks -------------------------------------------------------------------------------
-def env_base_id(env: Any) -> str | None:
-    """The base Gymnasium id under an env, VecEnv or env id (``None`` when it cannot be told).
-
-    :param env: a Gymnasium env, an SB3 VecEnv or an env id
-    :return: e.g. ``"Pendulum-v1"``
-    """
-    from ccmbrl.envs import base_env_id
-
-    try:
-        if isinstance(env, str):
-            spec = gym.spec(env)
-            return spec.kwargs.get("base_env_id") or env
-        if isinstance(env, VecEnv):
-            try:
-                found = env.get_attr("base_env_id", indices=[0])[0]
-            except AttributeError:
-                found = None
-            if found is None:
-                spec = env.get_attr("spec", indices=[0])[0]
-                found = None if spec is None else spec.kwargs.get("base_env_id") or spec.id
-            return found
-        if isinstance(env, gym.Env):
-            return base_env_id(env)
-    except (gym.error.Error, ValueError, TypeError, AttributeError, IndexError):
-        return None
-    return None
-
-
 def check_env_id(expected: str | None, env: Any, what: str) -> None:
     """Refuse an env of another base env than the agent was built for.
 
@@ -276,6 +248,21 @@ def check_env_id(expected: str | None, env: Any, what: str) -> None:
             f"{got!r} (same spaces or not, its dynamics differ); pass an env of {expected!r}, "
             "or build a new agent for this env"
         )
+
+
+def set_env_checked(agent: Any, sb3_set_env: Any, env: Any, force_reset: bool) -> None:
+    """``MPCAgent.set_env`` (``sb3_set_env``: SB3's, bound to the agent): refuse another base
+    env, and name the spaces the agent was built for when SB3 refuses the env's."""
+    spaces_of = (getattr(env, "observation_space", None), getattr(env, "action_space", None))
+    if spaces_of == (agent.observation_space, agent.action_space):  # else SB3's message below
+        check_env_id(agent.base_env_id, env, "set_env to")
+    try:
+        sb3_set_env(env, force_reset=force_reset)
+    except (ValueError, AssertionError) as err:
+        raise ValueError(
+            f"{err}. This MPCAgent was built for observation space {agent.observation_space} "
+            f"and action space {agent.action_space}: pass an env with exactly these spaces"
+        ) from err
 
 
 # -- the safe load ------------------------------------------------------------------------------
@@ -375,4 +362,39 @@ def load_agent_safely(
             f"{label}: the saved weights do not fit the agent it describes ({first}): the file "
             "is damaged or from another version"
         ) from None
+    return agent
+
+
+# -- MPCAgent.load ------------------------------------------------------------------------------
+#: ``MPCAgent.load`` arguments that only SB3's unpickling load uses.
+_SB3_ONLY = ("custom_objects", "print_system_info")
+
+
+def load_agent(cls: Any, sb3_load: Any, path: Any, safe: bool, **kwargs: Any) -> Any:
+    """``MPCAgent.load``: check the zip, load it (:func:`load_agent_safely` when ``safe``, else
+    ``sb3_load``: SB3's unpickling ``BaseAlgorithm.load`` bound to ``cls``), explain a space
+    mismatch, and refuse an env of another base env.
+
+    :param kwargs: ``load``'s other arguments (``env``, ``device``, ``force_reset``, SB3's
+        ``custom_objects`` and ``print_system_info``, the attributes to override)
+    :return: the loaded agent
+    """
+    check_agent_zip(path)
+    env = kwargs.get("env")
+    try:
+        if safe:
+            agent = load_agent_safely(
+                cls, path, **{k: v for k, v in kwargs.items() if k not in _SB3_ONLY}
+            )
+        else:
+            agent = sb3_load(path, **kwargs)
+    except ValueError as err:
+        if "spaces do not match" not in str(err):
+            raise
+        raise ValueError(
+            f"cannot load {path!r} onto this env: {err}. Pass an env with the spaces the agent "
+            "was trained on (same pixel env id, size and frames), or env=None to predict only"
+        ) from err
+    if env is not None:
+        check_env_id(agent.base_env_id, env, f"load {str(path)!r} onto")
     return agent

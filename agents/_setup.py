@@ -1,12 +1,11 @@
 """How :class:`~ccmbrl.agents.MPCAgent` is set up: which world model its ``policy`` argument
 names, the checks of its arguments, the facts it reads from a copy of its env (base id, default
-horizon, goal image), the planner's first plan and the replay buffer."""
+horizon, goal image), its world model, policy and first plan (:func:`setup_model`, the body of
+``MPCAgent._setup_model``); the replay buffer is built by :mod:`ccmbrl.agents.buffer`."""
 
 from __future__ import annotations
 
 import dataclasses
-import shutil
-import weakref
 from collections.abc import Sequence
 from typing import Any
 
@@ -15,15 +14,14 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
-from torchrl.data import TensorDictReplayBuffer
 
-from ccmbrl.agents.buffer import add_dataset, make_replay_buffer
+from ccmbrl.agents.buffer import attach_replay_buffer
 from ccmbrl.agents.policy import MPCPolicy
-from ccmbrl.data import TransitionDataset
 from ccmbrl.envs import base_env_id, reset_to_state
 from ccmbrl.losses import ControllabilityLoss
 from ccmbrl.models import MODELS
 from ccmbrl.models.base import WorldModel
+from ccmbrl.recipes import recipe
 from ccmbrl.tasks import TASKS
 
 #: The pixel world model ``MPCAgent(policy="auto")`` builds for image observations.
@@ -256,7 +254,60 @@ def env_facts(
     return EnvFacts(base, horizon, goal_state, np.asarray(obs, dtype=obs_dtype).copy())
 
 
-# -- planner and buffer ------------------------------------------------------------------------
+def env_base_id(env: Any) -> str | None:
+    """The base Gymnasium id under an env, VecEnv or env id (``None`` when it cannot be told).
+
+    :param env: a Gymnasium env, an SB3 VecEnv or an env id
+    :return: e.g. ``"Pendulum-v1"``
+    """
+    try:
+        if isinstance(env, str):
+            spec = gym.spec(env)
+            return spec.kwargs.get("base_env_id") or env
+        if isinstance(env, VecEnv):
+            try:
+                found = env.get_attr("base_env_id", indices=[0])[0]
+            except AttributeError:
+                found = None
+            if found is None:
+                spec = env.get_attr("spec", indices=[0])[0]
+                found = None if spec is None else spec.kwargs.get("base_env_id") or spec.id
+            return found
+        if isinstance(env, gym.Env):
+            return base_env_id(env)
+    except (gym.error.Error, ValueError, TypeError, AttributeError, IndexError):
+        return None
+    return None
+
+
+def read_env_facts(agent: Any, need_goal: bool) -> None:
+    """Set the agent's base id, horizon and (when ``need_goal``) goal from a copy of its env.
+
+    :param agent: the agent (its ``env``, ``horizon``, ``goal_state``, ``seed`` and observation
+        space are read; ``base_env_id``, ``horizon`` and maybe ``goal_state`` / ``goal_obs`` set)
+    :param need_goal: also render the goal observation (the quadratic objective)
+    """
+    probe, is_copy = probe_env(agent.env)
+    try:
+        facts = env_facts(
+            probe,
+            horizon=agent.horizon,
+            goal_state=agent.goal_state,
+            need_goal=need_goal,
+            seed=agent.seed,
+            obs_dtype=agent.observation_space.dtype,
+        )
+    finally:
+        if is_copy:
+            probe.close()
+        else:
+            agent._last_obs = None  # the training env itself was moved: reset before learning
+    agent.base_env_id, agent.horizon = facts.base_env_id, facts.horizon
+    if need_goal:
+        agent.goal_state, agent.goal_obs = facts.goal_state, facts.goal_obs
+
+
+# -- world model, policy and buffer ------------------------------------------------------------
 def check_planner(policy: MPCPolicy, planner: str, action_space: spaces.Space) -> None:
     """Plan once from the goal latent so an unsupported action space fails here, clearly.
 
@@ -276,27 +327,71 @@ def check_planner(policy: MPCPolicy, planner: str, action_space: spaces.Space) -
     policy.reseed()
 
 
-def setup_buffer(
-    owner: Any,
-    buffer_size: int,
-    batch_size: int,
-    dataset: TransitionDataset | None,
-    observation_space: spaces.Box,
-    action_space: spaces.Space,
-) -> tuple[TensorDictReplayBuffer, str, weakref.finalize]:
-    """The agent's replay buffer, seeded with ``dataset``; its files go with ``owner``.
+def build_world_model(agent: Any) -> WorldModel:
+    """The agent's world model: the given instance, one rebuilt from the saved config, or a new
+    one for its spaces with its task's defaults and ``policy_kwargs`` (``world_model_config``
+    is set).
 
-    :param owner: the agent (its memmap folder is removed when it is collected, or at exit)
-    :param buffer_size: capacity in transitions
-    :param batch_size: the buffer's default sample size
-    :param dataset: offline transitions to copy in first, or ``None``
-    :param observation_space: the agent's observation space
-    :param action_space: the agent's action space
-    :return: ``(buffer, folder, cleanup)``
+    :param agent: the agent
+    :return: the world model
     """
-    buffer, folder = make_replay_buffer(buffer_size, batch_size)
-    # Remove the memmap files with the agent (or at interpreter exit).
-    cleanup = weakref.finalize(owner, shutil.rmtree, folder, True)
-    if dataset is not None:
-        add_dataset(buffer, dataset, observation_space, action_space)
-    return buffer, folder, cleanup
+    if agent.world_model_class is None:
+        agent.world_model_class = MODELS[default_model_name(agent.observation_space)]
+    if agent._world_model_init is not None:
+        model = agent._world_model_init
+        agent._world_model_init = None
+    elif agent.world_model_config is not None:
+        model = agent.world_model_class(**agent.world_model_config)
+    else:
+        task = TASKS.get(agent.base_env_id) if agent.base_env_id is not None else None
+        # the task's facts (termination, latent topology), then the user's arguments
+        kwargs = {**agent.world_model_class.task_defaults(task), **agent.policy_kwargs}
+        model = agent.world_model_class.for_spaces(
+            agent.observation_space, agent.action_space, **kwargs
+        )
+    agent.world_model_config = model.config()
+    return model
+
+
+def setup_model(agent: Any) -> None:
+    """``MPCAgent._setup_model``: the world model, the training arguments its recipe fills in,
+    the env's facts, the policy (planner + cost), its first plan and the replay buffer.
+
+    :param agent: the agent (``policy``, ``replay_buffer`` and the unset arguments are set)
+    """
+    agent.set_random_seed(agent.seed)
+    if agent.base_env_id is None and agent.env is not None:
+        read_env_facts(agent, need_goal=False)
+    model = build_world_model(agent)
+    # unset training arguments follow the model's recipe (ccmbrl.recipes)
+    defaults = recipe(model)
+    if agent.learning_rate is None:
+        agent.learning_rate = defaults["lr"]
+    agent.n_epochs = defaults["epochs"] if agent.n_epochs is None else agent.n_epochs
+    agent.batch_size = defaults["batch_size"] if agent.batch_size is None else agent.batch_size
+    agent._setup_lr_schedule()
+    need_goal = agent.objective == "quadratic" or (
+        agent.objective == "auto" and not model.has_reward
+    )
+    if agent.base_env_id is None or (need_goal and agent.goal_obs is None):
+        if agent.env is None:
+            raise ValueError("MPCAgent needs an env to read its task facts: pass env=...")
+        read_env_facts(agent, need_goal)
+    agent.policy = agent.policy_class(
+        agent.observation_space,
+        agent.action_space,
+        agent.lr_schedule,
+        world_model=model,
+        planner=agent.planner,
+        horizon=agent.horizon if agent.horizon is not None else 10,
+        planner_kwargs=agent.planner_kwargs,
+        cost_Q=agent.cost_Q,
+        cost_R=agent.cost_R,
+        goal_obs=agent.goal_obs,
+        seed=agent.seed,
+        objective=agent.objective,
+    )
+    agent.policy = agent.policy.to(agent.device)
+    # plan once from the goal latent so an unsupported action space fails here, clearly
+    check_planner(agent.policy, agent.planner, agent.action_space)
+    attach_replay_buffer(agent)

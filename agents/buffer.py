@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import tempfile
+import weakref
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +23,16 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from ccmbrl._atomic import remove_stale_leftovers
 from ccmbrl.data import TransitionDataset
 
-__all__ = ["add_dataset", "as_dataset", "make_replay_buffer", "step_transitions", "transitions"]
+__all__ = [
+    "add_dataset",
+    "as_dataset",
+    "attach_replay_buffer",
+    "make_replay_buffer",
+    "setup_buffer",
+    "step_transitions",
+    "store_transitions",
+    "transitions",
+]
 
 
 class _QuietStorageInit(logging.Filter):
@@ -217,3 +228,80 @@ def as_dataset(
         env_id=env_id,
         meta={"source": "MPCAgent.replay_buffer"},
     )
+
+
+def setup_buffer(
+    owner: Any,
+    buffer_size: int,
+    batch_size: int,
+    dataset: TransitionDataset | None,
+    observation_space: spaces.Box,
+    action_space: spaces.Space,
+) -> tuple[TensorDictReplayBuffer, str, weakref.finalize]:
+    """The agent's replay buffer, seeded with ``dataset``; its files go with ``owner``.
+
+    :param owner: the agent (its memmap folder is removed when it is collected, or at exit)
+    :param buffer_size: capacity in transitions
+    :param batch_size: the buffer's default sample size
+    :param dataset: offline transitions to copy in first, or ``None``
+    :param observation_space: the agent's observation space
+    :param action_space: the agent's action space
+    :return: ``(buffer, folder, cleanup)``
+    """
+    buffer, folder = make_replay_buffer(buffer_size, batch_size)
+    # Remove the memmap files with the agent (or at interpreter exit).
+    cleanup = weakref.finalize(owner, shutil.rmtree, folder, True)
+    if dataset is not None:
+        add_dataset(buffer, dataset, observation_space, action_space)
+    return buffer, folder, cleanup
+
+
+def attach_replay_buffer(agent: Any) -> None:
+    """Give the agent its replay buffer (:func:`setup_buffer`), seeded with its ``dataset``.
+
+    :param agent: the agent (``replay_buffer``, ``_buffer_dir`` and ``_buffer_cleanup`` are set;
+        ``_seed_dataset`` is dropped once copied in)
+    """
+    agent.replay_buffer, agent._buffer_dir, agent._buffer_cleanup = setup_buffer(
+        agent,
+        agent.buffer_size,
+        agent.batch_size,
+        agent._seed_dataset,
+        agent.observation_space,
+        agent.action_space,
+    )
+    agent._seed_dataset = None
+
+
+def store_transitions(
+    agent: Any,
+    actions: np.ndarray,
+    new_obs: np.ndarray,
+    rewards: np.ndarray,
+    dones: np.ndarray,
+    infos: list,
+) -> None:
+    """Add one VecEnv step to the agent's replay buffer and move its ``_last_obs`` on.
+
+    :param agent: the agent (its ``replay_buffer``, spaces, ``_last_obs`` and
+        ``_last_episode_starts`` are used and updated)
+    :param actions: the actions taken
+    :param new_obs: what ``step`` returned
+    :param rewards: rewards ``(n_envs,)``
+    :param dones: episode ends ``(n_envs,)``
+    :param infos: the step's infos
+    """
+    agent.replay_buffer.extend(
+        step_transitions(
+            agent.observation_space,
+            agent.action_space,
+            agent._last_obs,
+            actions,
+            new_obs,
+            rewards,
+            dones,
+            infos,
+        )
+    )
+    agent._last_obs = new_obs
+    agent._last_episode_starts = dones

@@ -2,15 +2,12 @@
 
 The class keeps SB3's protocol (``__init__``, ``_setup_model``, ``learn``, ``train``, ``save`` /
 ``load``); how its pieces are built from the arguments and the env is in
-:mod:`ccmbrl.agents._setup`, its replay buffer in :mod:`ccmbrl.agents.buffer` and its zips in
-:mod:`ccmbrl.agents._io`.
+:mod:`ccmbrl.agents._setup`, its replay buffer in :mod:`ccmbrl.agents.buffer`, its logger's
+records in :mod:`ccmbrl.agents._logging` and its zips in :mod:`ccmbrl.agents._io`.
 """
 
 from __future__ import annotations
 
-import sys
-import time
-import warnings
 from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
 
@@ -19,35 +16,24 @@ import torch
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import safe_mean
 from torchrl.data import TensorDictReplayBuffer
 
-from ccmbrl.agents._io import (
-    check_agent_zip,
-    check_env_id,
-    load_agent_safely,
-    save_agent,
-)
+from ccmbrl.agents._io import load_agent, save_agent, set_env_checked
+from ccmbrl.agents._logging import dump_logs, warn_if_never_trained
 from ccmbrl.agents._setup import (  # noqa: F401  (DEFAULT_PIXEL_MODEL: importable from here too)
     DEFAULT_PIXEL_MODEL,
     check_arguments,
-    check_planner,
     check_spaces,
-    default_model_name,
-    env_facts,
-    probe_env,
     resolve_policy,
-    setup_buffer,
+    setup_model,
     with_controllability,
 )
-from ccmbrl.agents.buffer import as_dataset, step_transitions
+from ccmbrl.agents.buffer import as_dataset, store_transitions
 from ccmbrl.agents.exploration import ColoredActionSampler, check_exploration_beta
 from ccmbrl.agents.policy import MPCPolicy
 from ccmbrl.data import TransitionDataset
-from ccmbrl.models import MODELS
 from ccmbrl.models.base import WorldModel
-from ccmbrl.recipes import recipe, train_model
-from ccmbrl.tasks import TASKS
+from ccmbrl.recipes import train_model
 
 SelfMPCAgent = TypeVar("SelfMPCAgent", bound="MPCAgent")
 
@@ -187,95 +173,10 @@ class MPCAgent(BaseAlgorithm):
             self._setup_model()
 
     # -- setup ---------------------------------------------------------------------------------
-    def _env_facts(self, need_goal: bool) -> None:
-        """Base id, default horizon and (for the quadratic objective) the goal observation, read
-        from a copy of the env."""
-        probe, is_copy = probe_env(self.env)
-        try:
-            facts = env_facts(
-                probe,
-                horizon=self.horizon,
-                goal_state=self.goal_state,
-                need_goal=need_goal,
-                seed=self.seed,
-                obs_dtype=self.observation_space.dtype,
-            )
-        finally:
-            if is_copy:
-                probe.close()
-            else:
-                self._last_obs = None  # the training env itself was moved: reset before learning
-        self.base_env_id, self.horizon = facts.base_env_id, facts.horizon
-        if need_goal:
-            self.goal_state, self.goal_obs = facts.goal_state, facts.goal_obs
-
-    def _build_world_model(self) -> WorldModel:
-        if self.world_model_class is None:
-            self.world_model_class = MODELS[default_model_name(self.observation_space)]
-        if self._world_model_init is not None:
-            model = self._world_model_init
-            self._world_model_init = None
-        elif self.world_model_config is not None:
-            model = self.world_model_class(**self.world_model_config)
-        else:
-            task = TASKS.get(self.base_env_id) if self.base_env_id is not None else None
-            # the task's facts (termination, latent topology), then the user's arguments
-            kwargs = {**self.world_model_class.task_defaults(task), **self.policy_kwargs}
-            model = self.world_model_class.for_spaces(
-                self.observation_space, self.action_space, **kwargs
-            )
-        self.world_model_config = model.config()
-        return model
-
     def _setup_model(self) -> None:
-        """Build the world model, the policy (planner + cost) and the replay buffer."""
-        self.set_random_seed(self.seed)
-        if self.base_env_id is None and self.env is not None:
-            self._env_facts(need_goal=False)
-        model = self._build_world_model()
-        # unset training arguments follow the model's recipe (ccmbrl.recipes)
-        defaults = recipe(model)
-        if self.learning_rate is None:
-            self.learning_rate = defaults["lr"]
-        self.n_epochs = defaults["epochs"] if self.n_epochs is None else self.n_epochs
-        self.batch_size = defaults["batch_size"] if self.batch_size is None else self.batch_size
-        self._setup_lr_schedule()
-        need_goal = self.objective == "quadratic" or (
-            self.objective == "auto" and not model.has_reward
-        )
-        if self.base_env_id is None or (need_goal and self.goal_obs is None):
-            if self.env is None:
-                raise ValueError("MPCAgent needs an env to read its task facts: pass env=...")
-            self._env_facts(need_goal)
-        self.policy = self.policy_class(
-            self.observation_space,
-            self.action_space,
-            self.lr_schedule,
-            world_model=model,
-            planner=self.planner,
-            horizon=self.horizon if self.horizon is not None else 10,
-            planner_kwargs=self.planner_kwargs,
-            cost_Q=self.cost_Q,
-            cost_R=self.cost_R,
-            goal_obs=self.goal_obs,
-            seed=self.seed,
-            objective=self.objective,
-        )
-        self.policy = self.policy.to(self.device)
-        # plan once from the goal latent so an unsupported action space fails here, clearly
-        check_planner(self.policy, self.planner, self.action_space)
-        self._setup_buffer()
-
-    def _setup_buffer(self) -> None:
-        self.replay_buffer, self._buffer_dir, self._buffer_cleanup = setup_buffer(
-            self,
-            self.buffer_size,
-            self.batch_size,
-            self._seed_dataset,
-            self.observation_space,
-            self.action_space,
-        )
-        self._seed_dataset = None
+        """Build the world model, the policy (planner + cost) and the replay buffer
+        (:func:`ccmbrl.agents._setup.setup_model`)."""
+        setup_model(self)
 
     def buffer_dataset(self) -> TransitionDataset:
         """The replay buffer's content as a ``TransitionDataset`` (memory-mapped views, no copy).
@@ -374,16 +275,7 @@ class MPCAgent(BaseAlgorithm):
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
-        if total_timesteps <= self.learning_starts:
-            # the loop fits only once num_timesteps >= learning_starts, and stops at the total
-            warnings.warn(
-                f"learn() stops at {total_timesteps} steps, before learning_starts="
-                f"{self.learning_starts}: the world model is never trained in this call (random "
-                "actions only, no train/* logs); pass total_timesteps > learning_starts, or a "
-                "smaller learning_starts",
-                UserWarning,
-                stacklevel=2,
-            )
+        warn_if_never_trained(total_timesteps, self.learning_starts)
         callback.on_training_start(locals(), globals())
         env = self.env
         assert env is not None and self._last_obs is not None
@@ -415,7 +307,7 @@ class MPCAgent(BaseAlgorithm):
             if not callback.on_step():
                 break
             self._update_info_buffer(infos, dones)
-            self._store_transitions(actions, new_obs, rewards, dones, infos)
+            store_transitions(self, actions, new_obs, rewards, dones, infos)
             self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
             for done in dones:
                 if done:
@@ -427,45 +319,9 @@ class MPCAgent(BaseAlgorithm):
         callback.on_training_end()
         return self
 
-    def _store_transitions(
-        self,
-        actions: np.ndarray,
-        new_obs: np.ndarray,
-        rewards: np.ndarray,
-        dones: np.ndarray,
-        infos: list,
-    ) -> None:
-        self.replay_buffer.extend(
-            step_transitions(
-                self.observation_space,
-                self.action_space,
-                self._last_obs,
-                actions,
-                new_obs,
-                rewards,
-                dones,
-                infos,
-            )
-        )
-        self._last_obs = new_obs
-        self._last_episode_starts = dones
-
     def dump_logs(self) -> None:
         """Write the logger's records at ``num_timesteps`` (SB3's off-policy keys)."""
-        time_elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
-        fps = int((self.num_timesteps - self._num_timesteps_at_start) / time_elapsed)
-        self.logger.record("time/episodes", self._episode_num, exclude="tensorboard")
-        if self.ep_info_buffer:
-            self.logger.record(
-                "rollout/ep_rew_mean", safe_mean([ep["r"] for ep in self.ep_info_buffer])
-            )
-            self.logger.record(
-                "rollout/ep_len_mean", safe_mean([ep["l"] for ep in self.ep_info_buffer])
-            )
-        self.logger.record("time/fps", fps)
-        self.logger.record("time/time_elapsed", int(time_elapsed), exclude="tensorboard")
-        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
-        self.logger.dump(step=self.num_timesteps)
+        dump_logs(self)
 
     # -- env handling --------------------------------------------------------------------------
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
@@ -474,23 +330,9 @@ class MPCAgent(BaseAlgorithm):
         :param env: the new env; its base env (e.g. ``Pendulum-v1``) must be the agent's
         :param force_reset: reset it before the next ``learn``
         """
-        spaces_of = (getattr(env, "observation_space", None), getattr(env, "action_space", None))
-        if spaces_of == (self.observation_space, self.action_space):  # else SB3's message below
-            check_env_id(self.base_env_id, env, "set_env to")
-        try:
-            super().set_env(env, force_reset=force_reset)
-        except (ValueError, AssertionError) as err:
-            raise ValueError(
-                f"{err}. This MPCAgent was built for observation space {self.observation_space} "
-                f"and action space {self.action_space}: pass an env with exactly these spaces"
-            ) from err
+        set_env_checked(self, super().set_env, env, force_reset)
 
-    def save(
-        self,
-        path: Any,
-        exclude: Any = None,
-        include: Any = None,
-    ) -> None:
+    def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
         """Save the agent to SB3's zip, atomically (a temporary file renamed into place).
 
         A crash mid-save leaves the previous file intact. Besides SB3's members the zip holds
@@ -537,29 +379,15 @@ class MPCAgent(BaseAlgorithm):
         :param kwargs: attributes to override after loading
         :return: the loaded agent
         """
-        check_agent_zip(path)
-        try:
-            if safe:
-                agent = load_agent_safely(
-                    cls, path, env=env, device=device, force_reset=force_reset, **kwargs
-                )
-            else:
-                agent = super().load(
-                    path,
-                    env=env,
-                    device=device,
-                    custom_objects=custom_objects,
-                    print_system_info=print_system_info,
-                    force_reset=force_reset,
-                    **kwargs,
-                )
-        except ValueError as err:
-            if "spaces do not match" not in str(err):
-                raise
-            raise ValueError(
-                f"cannot load {path!r} onto this env: {err}. Pass an env with the spaces the agent "
-                "was trained on (same pixel env id, size and frames), or env=None to predict only"
-            ) from err
-        if env is not None:
-            check_env_id(agent.base_env_id, env, f"load {str(path)!r} onto")
-        return agent
+        return load_agent(
+            cls,
+            super().load,
+            path,
+            safe,
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
