@@ -40,8 +40,9 @@ class Task:
     :param reward_fn: the env's reward as a function of a step on *state observations*,
         ``reward_fn(obs, action, next_obs) -> reward`` (torch, any leading shape, model-space
         actions: a Box scaled to [-1, 1]), as mbrl-lib's ``reward_fns``. Registered only where a
-        learned reward head cannot work: a sparse reward that random exploration never sees
-        (MountainCar's flag). State models plan on it instead of a head (``MLP(known_reward=)``)
+        learned head cannot work: a sparse reward that random exploration never sees
+        (MountainCar's flag), a termination it seldom reaches (CartPole's track end). State
+        models plan on it instead of a head (``MLP(known_reward=)``)
     :param termination_fn: the env's termination on state observations,
         ``termination_fn(obs, action, next_obs) -> bool tensor``, beside ``reward_fn``
     """
@@ -151,6 +152,18 @@ register_task(
         pixel_model_kwargs={"position_dim": 2, "circle": True},  # the rod's angle lives on S¹
     )
 )
+
+
+def _cartpole_fallen(obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> Any:
+    # Gymnasium's CartPole-v1 thresholds: the cart leaves ±2.4 or the pole passes ±12°
+    x, theta = next_obs[..., 0], next_obs[..., 2]
+    return (x.abs() > 2.4) | (theta.abs() > 12 * 2 * PI / 360)
+
+
+def _cartpole_reward(obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> Any:
+    return torch.ones(next_obs.shape[:-1], dtype=next_obs.dtype, device=next_obs.device)
+
+
 register_task(
     Task(
         "CartPole-v1",
@@ -159,11 +172,18 @@ register_task(
         goal_angle_index=2,
         dt_attribute="tau",
         default_dt=0.02,
-        horizon=10,  # 0.2 s at τ = 0.02 balances the pole
+        # 1 s ahead: at 0.2 s (10 steps) even the true dynamics let the cart drift off the
+        # track within 500 steps (3 of 5 episodes); at 1 s all 5 balance (docs/why-control.md)
+        lookahead_s=1.0,
         oracle_weights=(0.1, 0.1, 1.0, 0.1),  # (x, ẋ, θ, θ̇)
         strip_start=(0.0, 0.0, PI / 10, 0.0),  # pole π/10 from the top
         terminates=True,
         pixel_model_kwargs={"position_dim": 4, "circle": False},
+        # known, because exploration seldom reaches the track's end: a learned termination head
+        # knows the pole's ±12° but not the cart's ±2.4, and every failed episode of the learned
+        # agent ended there
+        reward_fn=_cartpole_reward,
+        termination_fn=_cartpole_fallen,
     )
 )
 

@@ -340,7 +340,9 @@ def test_mlp_agent_on_state_envs(env_id: str) -> None:
     z = torch.as_tensor(obs, dtype=torch.float32)[None]
     a = torch.zeros(1, model.action_dim)
     assert (model.continuation(z, a, z) is not None) == (env_id != "Pendulum-v1")
-    assert (model.known_reward is not None) == (env_id == "MountainCarContinuous-v0")
+    assert (model.known_reward is not None) == (
+        env_id in ("CartPole-v1", "MountainCarContinuous-v0")
+    )
 
 
 def test_quadratic_objective_needs_a_pixel_env() -> None:

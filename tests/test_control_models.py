@@ -224,6 +224,22 @@ def test_mlp_known_reward_plans_on_the_tasks_reward_and_flag(tmp_path):
         MLP((3,), 1, known_reward="Pendulum-v1")
 
 
+def test_cartpole_known_termination_is_gymnasiums_thresholds():
+    model = MLP.for_env(gym.make("CartPole-v1"))
+    z = torch.zeros(4, 4)
+    z_next = torch.tensor(
+        [[2.39, 0, 0.2, 0], [2.41, 0, 0.0, 0], [0.0, 0, -0.21, 0], [-2.5, 0, 0.0, 0]]
+    )
+    a = torch.zeros(4, 2)
+    torch.testing.assert_close(model.continuation(z, a, z_next), torch.tensor([1.0, 0, 0, 0]))
+    torch.testing.assert_close(model.reward(z, a, z_next), torch.ones(4))
+    env = gym.make("CartPole-v1")
+    env.reset(seed=0)
+    env.unwrapped.state = np.array([2.39, 1.0, 0.0, 0.0])
+    obs, _, terminated, _, _ = env.step(1)
+    assert terminated == bool(model.continuation(z[:1], a[:1], torch.tensor(obs)[None]) == 0)
+
+
 # -- FrameAE ------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def pixel_data():

@@ -225,7 +225,7 @@ def test_cem_balances_the_oracle_cartpole():
     # Weight the pole angle: over a 0.2 s horizon the cart's speed would otherwise dominate.
     goal = oracle.state_to_latent(goal_state_for("CartPole-v1"))
     cost = QuadraticCost(goal, Q=[0.01, 0.1, 100.0, 1.0], R=0.0)
-    planner = CEM(100, 10, 3, horizon=default_horizon("CartPole-v1"), seed=0)
+    planner = CEM(100, 10, 3, horizon=10, seed=0)  # 100 steps need only 0.2 s ahead
     env.unwrapped.state = np.array([0.0, 0.0, 0.15, 0.0])
     for t in range(100):
         z = oracle.state_to_latent(env.unwrapped.state.copy())[None]
@@ -337,11 +337,12 @@ def test_make_planner():
 def test_goals_and_horizons():
     np.testing.assert_array_equal(goal_state_for("Pendulum-v1"), np.zeros(2))
     np.testing.assert_array_equal(goal_state_for("CartPole-v1"), np.zeros(4))
-    # 2 s ahead for the pendulum (docs/planners.md), 10 steps for the cart-pole
+    # 2 s ahead for the pendulum (docs/planners.md), 1 s for the cart-pole
     assert default_horizon("Pendulum-v1") == 40
     assert default_horizon("Pendulum-v1", 0.05) == 40
     assert default_horizon("Pendulum-v1", 0.1) == 20
-    assert default_horizon("CartPole-v1") == 10
+    assert default_horizon("CartPole-v1") == 50
+    assert default_horizon("CartPole-v1", 0.01) == 100
     with pytest.raises(ValueError, match="NoSuchEnv"):
         goal_state_for("NoSuchEnv-v0")
     with pytest.raises(ValueError, match="dt"):

@@ -1,0 +1,60 @@
+"""iCEM on MountainCarContinuous-v0's true dynamics (written out in torch) and its known reward.
+
+Checks that the task's planning facts (80-step horizon, ``Task.reward_fn``) can reach the flag
+before any model is learned; prints (return, steps) of 3 episodes per planner spec:
+
+python benchmarks/experiments/planners_mountaincar.py "dict(horizon=80)" "dict(horizon=30)"
+"""
+
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from ccmbrl.planning import RewardObjective, make_planner
+from ccmbrl.tasks import get_task
+
+torch.set_num_threads(1)
+task = get_task("MountainCarContinuous-v0")
+
+
+class TrueMountainCar:
+    """Gymnasium's MountainCarContinuous-v0 step, batched (power 0.0015, gravity 0.0025)."""
+
+    has_reward, action_dim, latent_dim = True, 1, 2
+
+    def transition(self, z, a):
+        x, v = z[..., 0], z[..., 1]
+        v = (v + 0.0015 * a[..., 0].clamp(-1, 1) - 0.0025 * torch.cos(3 * x)).clamp(-0.07, 0.07)
+        x = (x + v).clamp(-1.2, 0.6)
+        v = torch.where((x <= -1.2) & (v < 0), torch.zeros_like(v), v)
+        return torch.stack([x, v], -1)
+
+    def reward(self, z, a, z_next):
+        return task.reward_fn(z, a, z_next)
+
+    def continuation(self, z, a, z_next):
+        return 1.0 - task.termination_fn(z, a, z_next).float()
+
+
+model = TrueMountainCar()
+env = gym.make("MountainCarContinuous-v0")
+for spec in sys.argv[1:]:
+    planner = make_planner("icem", seed=0, **eval(spec))  # noqa: S307 (a lab notebook)
+    episodes, n, t = [], 0, time.perf_counter()
+    for ep in range(3):
+        obs, _ = env.reset(seed=ep)
+        planner.reset()
+        ret, steps = 0.0, 0
+        for _ in range(300):
+            a = planner.plan(
+                model, torch.as_tensor(obs)[None], RewardObjective(model), env.action_space
+            )
+            obs, r, terminated, _, _ = env.step(np.asarray(a).reshape(1))
+            ret, n, steps = ret + r, n + 1, steps + 1
+            if terminated:
+                break
+        episodes.append((round(ret, 1), steps))
+    print(spec, episodes, f"{1000 * (time.perf_counter() - t) / n:.0f} ms/step", flush=True)
