@@ -312,7 +312,8 @@ def default_horizon(base_id: str, dt: float | None = None) -> int:
 
     Pendulum: ``ceil(2.0 / dt)`` steps (40 at Gymnasium's dt = 0.05, 20 at the paper's dt = 0.1):
     with the true dynamics a 1 s look-ahead swings up from PCC's starts only 41% of the time
-    against 63% at 2 s (docs/planners.md). CartPole: 10 steps (0.2 s at τ = 0.02).
+    against 63% at 2 s (docs/planners.md). CartPole: ``ceil(1.0 / τ)`` (50 at τ = 0.02: at
+    0.2 s even the true dynamics let the cart run off the track within 500 steps).
 
     :param base_id: Gymnasium id of the base env
     :param dt: the env's time step in seconds (default: Gymnasium's)
