@@ -31,9 +31,10 @@ CONFIGS = [
     ("CEM 500×5", "cem", {}),
     ("CEM 500×5 + coloured noise", "cem", {"noise_beta": 2.0}),
     ("CEM 500×5 + return best", "cem", {"return_best": True}),
-    ("iCEM 300 (decay 1.25, 5 it.)", "icem", {"num_samples": 300}),
-    ("iCEM 500 (decay 1.25, 5 it.)", "icem", {}),
-    ("iCEM 1000 (decay 1.25, 5 it.)", "icem", {"num_samples": 1000}),
+    ("iCEM 300×3 (the default)", "icem", {}),
+    ("iCEM 300×5", "icem", {"iterations": 5}),
+    ("iCEM 500×5 (the old default)", "icem", {"num_samples": 500, "iterations": 5}),
+    ("iCEM 1000×5", "icem", {"num_samples": 1000, "iterations": 5}),
     ("MPPI 500×3", "mppi", {"num_samples": 500, "iterations": 3}),
     (
         "MPPI 500×3 + coloured noise",
@@ -51,7 +52,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="2 configs, 2 starts (smoke run)")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    configs, horizons = (CONFIGS[:1] + CONFIGS[4:5], (20,)) if args.quick else (CONFIGS, HORIZONS)
+    configs, horizons = (CONFIGS[:1] + CONFIGS[3:4], (20,)) if args.quick else (CONFIGS, HORIZONS)
     n_starts, steps = (2, 10) if args.quick else (10, 50)
     env = gym.make("ccmbrl/PixelPendulum-v1", dt=0.1)
     protocol = ev.get_protocol("pendulum-swingup")
