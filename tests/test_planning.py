@@ -343,6 +343,7 @@ def test_goals_and_horizons():
     assert default_horizon("Pendulum-v1", 0.1) == 20
     assert default_horizon("CartPole-v1") == 50
     assert default_horizon("CartPole-v1", 0.01) == 100
+    assert default_horizon("MountainCarContinuous-v0") == 80  # the flag is 66 steps away
     with pytest.raises(ValueError, match="NoSuchEnv"):
         goal_state_for("NoSuchEnv-v0")
     with pytest.raises(ValueError, match="dt"):
