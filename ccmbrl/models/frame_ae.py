@@ -101,15 +101,16 @@ class FrameAE(WorldModel):
     #: epochs of the inner dynamics on the frozen latents (measured on the pendulum swing-up,
     #: docs/why-control.md).
     #: The agent's refits continue the trained model on the grown replay buffer: 3 passes of the
-    #: autoencoder and 20 of the dynamics (the first fit's 15 and 60 on every refit would cost
-    #: more than SAC's whole run).
+    #: autoencoder (the first fit's 15 on every refit would cost more than SAC's whole run) and
+    #: 100 of the cheap latent dynamics (measured online: 20 left the swing-up at 0.008
+    #: time-in-goal and a return of −805, 100 gave 0.240 and −521, at no extra wall time).
     train_defaults = {
         "epochs": 15,
         "batch_size": 128,
         "lr": 1e-3,
         "dynamics_epochs": 60,
         "refit_epochs": 3,
-        "refit_dynamics_epochs": 20,
+        "refit_dynamics_epochs": 100,
     }
 
     #: The inner dynamics' defaults (measured on two encoders, docs/why-control.md): ReLU plans
