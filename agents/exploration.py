@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from ccmbrl.models.actions import from_model_action, space_action_dim
 from ccmbrl.planning import colored_noise
 
 __all__ = ["ColoredActionSampler", "check_exploration_beta"]
@@ -63,10 +64,7 @@ class ColoredActionSampler:
             raise TypeError(f"action space {action_space!r} is not a Box or Discrete space")
         self.action_space, self.beta = action_space, check_exploration_beta(beta)
         self.n_envs, self.block = int(n_envs), int(block)
-        if isinstance(action_space, gym.spaces.Box):
-            self._channels = int(np.prod(action_space.shape))
-        else:
-            self._channels = int(action_space.n)
+        self._channels = space_action_dim(action_space)
         if isinstance(action_space, gym.spaces.Box) and not action_space.is_bounded():
             raise ValueError(
                 f"action space {action_space!r} is unbounded: random actions need finite bounds"
@@ -93,8 +91,5 @@ class ColoredActionSampler:
             self._noise, self._t = noise.transpose(1, 2).numpy(), 0
         x = self._noise[:, self._t]
         self._t += 1
-        if isinstance(space, gym.spaces.Discrete):
-            return (x.argmax(-1) + int(space.start)).astype(space.dtype)
-        low, high = space.low.reshape(-1), space.high.reshape(-1)
-        a = np.clip((low + high) / 2 + (high - low) / 2 * x, low, high)
-        return a.reshape(self.n_envs, *space.shape).astype(space.dtype)
+        # the model-side action codec: a clipped, rescaled Box value or a Discrete arg-max
+        return from_model_action(space, torch.from_numpy(x))
