@@ -149,7 +149,10 @@ register_task(
         # the planner does not pump energy and never swings up
         oracle_weights=(1.0, 1.0, 0.1),
         strip_start=(PI - PI / 4, 0.0),  # π/4 from the bottom, at rest
-        pixel_model_kwargs={"position_dim": 2, "circle": True},  # the rod's angle lives on S¹
+        # the rod's angle lives on S¹, its velocity is the angle turned between two frames
+        # (online pixel agent, learn(5000): return −457 with a chord-difference velocity, −193
+        # with the angle; docs/why-control.md §6)
+        pixel_model_kwargs={"position_dim": 2, "circle": True, "velocity": "angle"},
     )
 )
 

@@ -1,5 +1,7 @@
 """State and pixel models that plan on the predicted return: MLP, FrameAE, RewardObjective, iCEM."""
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -250,7 +252,7 @@ def pixel_data():
 def test_frame_ae_latent_is_position_and_frame_difference(pixel_data):
     env, ds = pixel_data
     torch.manual_seed(0)
-    model = FrameAE.for_env(env, dynamics_kwargs={"hidden": 16})
+    model = FrameAE.for_env(env, velocity="difference", dynamics_kwargs={"hidden": 16})
     assert model.latent_dim == 4
     obs = ds.obs[:6]
     z = model.encode(obs).mean
@@ -262,6 +264,25 @@ def test_frame_ae_latent_is_position_and_frame_difference(pixel_data):
     still[:, 0] = still[:, 1]
     assert float(model.encode(still).mean[:, 2:].detach().abs().max()) < 1e-5
     assert model.decode(z).shape == (6, *env.observation_space.shape)
+
+
+def test_frame_ae_angle_velocity_is_the_signed_turn_between_frames(pixel_data):
+    env, ds = pixel_data
+    torch.manual_seed(0)
+    model = FrameAE.for_env(env, dynamics_kwargs={"hidden": 16})  # the pendulum task's default
+    assert model.latent_dim == 3 and model.config()["velocity"] == "angle"
+    obs = ds.obs[:6]
+    z = model.encode(obs).mean.detach()
+    e = model.encode_frames(obs).detach()
+    turn = torch.atan2(e[:, 1, 1], e[:, 1, 0]) - torch.atan2(e[:, 0, 1], e[:, 0, 0])
+    turn = torch.remainder(turn + math.pi, 2 * math.pi) - math.pi
+    torch.testing.assert_close(z[:, :2], e[:, 1])
+    torch.testing.assert_close(z[:, 2], model.velocity_scale * turn, atol=1e-5, rtol=1e-5)
+    # the earlier frame's code is recovered by turning back: decode sees the same codes
+    back = model._earlier_code(z[:, :2], z[:, 2:] / model.velocity_scale, 1)
+    torch.testing.assert_close(back, e[:, 0], atol=1e-5, rtol=1e-5)
+    assert model.decode(z).shape == (6, *env.observation_space.shape)
+    assert model.transition(z, torch.zeros(6, 1)).shape == (6, 3)
 
 
 def test_frame_ae_fit_and_fit_dynamics(pixel_data, tmp_path):
@@ -278,7 +299,7 @@ def test_frame_ae_fit_and_fit_dynamics(pixel_data, tmp_path):
         assert torch.equal(p, q)  # the encoder is frozen in the decoupled refit
     z = model.encode(ds.obs[:4]).mean
     a = torch.zeros(4, 1)
-    assert model.transition(z, a).shape == (4, 4)
+    assert model.transition(z, a).shape == (4, model.latent_dim)
     assert model.reward(z, a, z).shape == (4,)
     loaded = WorldModel.load(model.save(tmp_path / "f"))
     torch.testing.assert_close(loaded.encode(ds.obs[:4]).mean, z)
@@ -302,6 +323,12 @@ def test_frame_ae_bad_arguments():
         FrameAE((2, 8, 8), 1, position_dim=3)
     with pytest.raises(ValueError, match="latent_dim"):
         FrameAE((2, 8, 8), 1, latent_dim=3)
+    with pytest.raises(ValueError, match="velocity='angle' needs circle=True"):
+        FrameAE((2, 8, 8), 1, position_dim=4, circle=False, velocity="angle")
+    with pytest.raises(ValueError, match="velocity='spin' is unknown"):
+        FrameAE((2, 8, 8), 1, velocity="spin")
+    with pytest.raises(ValueError, match="latent_dim=4 must be position_dim \\+ 1 = 3"):
+        FrameAE((2, 8, 8), 1, velocity="angle", latent_dim=4)
 
 
 # -- probes ---------------------------------------------------------------------------------------

@@ -2,11 +2,13 @@
 
 Each frame is encoded on its own (a shared per-frame encoder ``e``); the latent of an observation
 ``[x_{t-1}, x_t]`` is ``z = [e(x_t), s · (e(x_t) − e(x_{t-1}))]``: the position code and its
-frame difference. A decoder reconstructs every frame from its own code, so ``e`` is trained by
-reconstruction alone; the velocity half needs no learning at all. Dynamics, reward and
-termination are an inner :class:`~ccmbrl.models.MLP` on these latents, trained on detached codes
-(the decoupled recipe: the encoder never bends to make the dynamics easy, and the inner model can
-be refitted on cached latents in seconds with :meth:`FrameAE.fit_dynamics`, e.g. for a β sweep).
+frame difference — or, for a code on the unit circle (``velocity="angle"``), the position and the
+signed angle turned between the frames, ``z = [e(x_t), s · ∠(e(x_{t-1}), e(x_t))]``. A decoder
+reconstructs every frame from its own code, so ``e`` is trained by reconstruction alone; the
+velocity half needs no learning at all. Dynamics, reward and termination are an inner
+:class:`~ccmbrl.models.MLP` on these latents, trained on detached codes (the decoupled recipe:
+the encoder never bends to make the dynamics easy, and the inner model can be refitted on cached
+latents in seconds with :meth:`FrameAE.fit_dynamics`, e.g. for a β sweep).
 
 Why (measured, docs/why-control.md): E2C's and a two-frame autoencoder's latents do not hold the
 pendulum's velocity (probe R² θ̇ 0.08 / 0.004), and nothing plans without it.
@@ -77,11 +79,17 @@ class FrameAE(WorldModel):
 
     :param obs_shape: ``(frames, H, W)`` with ``frames >= 2``
     :param action_dim: model-side action size ``m``
-    :param latent_dim: ``2 · position_dim`` (derived; accepted for a uniform interface)
+    :param latent_dim: ``2 · position_dim``, or ``3`` with ``velocity="angle"`` (derived;
+        accepted for a uniform interface)
     :param position_dim: size ``k`` of the per-frame position code
     :param circle: project the position code onto the unit circle (``position_dim == 2``): the
         configuration space of a pendulum-like rotor is S¹, so a flat code must fold or tear it
-    :param velocity_scale: ``s``, scale of the frame difference in the latent
+    :param velocity: how the latent holds the velocity: ``"difference"`` (the ``k``-vector
+        ``e(x_t) − e(x_{t-1})``) or ``"angle"`` (``circle=True`` only: the one signed angle
+        between the two codes on the circle, i.e. the rotor's angular velocity — the state's own
+        coordinates; a chord vector instead turns with the angle, so the dynamics must learn that
+        rotation from data)
+    :param velocity_scale: ``s``, scale of the velocity in the latent
     :param hidden: width of the encoder's and decoder's hidden layers
     :param blur: standard deviation (in pooled pixels) of a Gaussian blur applied to every frame
         before it is encoded and as the reconstruction target: a thin rod's pixels barely overlap
@@ -126,6 +134,7 @@ class FrameAE(WorldModel):
         *,
         position_dim: int = 2,
         circle: bool = True,
+        velocity: str = "difference",
         velocity_scale: float = 4.0,
         hidden: int = 256,
         blur: float = 1.5,
@@ -145,9 +154,19 @@ class FrameAE(WorldModel):
             raise ValueError(f"position_dim={position_dim!r} must be a positive integer")
         if circle and k != 2:
             raise ValueError(f"circle=True needs position_dim=2 (got {k}): or pass circle=False")
-        if latent_dim is not None and int(latent_dim) != 2 * k:
-            raise ValueError(f"latent_dim={latent_dim} must be 2 · position_dim = {2 * k}")
-        super().__init__(obs_shape, action_dim, 2 * k)
+        if velocity not in ("difference", "angle"):
+            raise ValueError(f"velocity={velocity!r} is unknown: use 'difference' or 'angle'")
+        if velocity == "angle" and not circle:
+            raise ValueError(
+                "velocity='angle' needs circle=True (an angle between codes on the unit circle): "
+                "or pass velocity='difference'"
+            )
+        n = k + (1 if velocity == "angle" else k)
+        if latent_dim is not None and int(latent_dim) != n:
+            what = "position_dim + 1" if velocity == "angle" else "2 · position_dim"
+            raise ValueError(f"latent_dim={latent_dim} must be {what} = {n}")
+        super().__init__(obs_shape, action_dim, n)
+        self.velocity = velocity
         if not float(velocity_scale) > 0:
             raise ValueError(f"velocity_scale={velocity_scale!r} must be > 0")
         self.position_dim, self.circle = k, bool(circle)
@@ -180,7 +199,7 @@ class FrameAE(WorldModel):
         else:
             self.encoder = mlp([pixels, self.hidden, self.hidden, k], "relu")
         self.decoder = mlp([k, self.hidden, self.hidden, pixels], "relu")
-        self.dynamics = MLP((2 * k,), action_dim, **self.dynamics_kwargs)
+        self.dynamics = MLP((n,), action_dim, **self.dynamics_kwargs)
 
     @property
     def has_reward(self) -> bool:  # type: ignore[override]
@@ -208,6 +227,7 @@ class FrameAE(WorldModel):
             **super().config(),
             "position_dim": self.position_dim,
             "circle": self.circle,
+            "velocity": self.velocity,
             "velocity_scale": self.velocity_scale,
             "hidden": self.hidden,
             "blur": self.blur,
@@ -254,10 +274,22 @@ class FrameAE(WorldModel):
         return self._code(self._pixels(frames))
 
     def _latent(self, e_prev: torch.Tensor, e_now: torch.Tensor) -> torch.Tensor:
+        if self.velocity == "angle":  # signed angle from e_prev to e_now on the unit circle
+            cross = e_prev[..., 0] * e_now[..., 1] - e_prev[..., 1] * e_now[..., 0]
+            turn = torch.atan2(cross, (e_prev * e_now).sum(-1)).unsqueeze(-1)
+            return torch.cat([e_now, self.velocity_scale * turn], -1)
         return torch.cat([e_now, self.velocity_scale * (e_now - e_prev)], -1)
 
+    def _earlier_code(self, e_now: torch.Tensor, vel: torch.Tensor, steps: int) -> torch.Tensor:
+        """The position code ``steps`` frames before ``e_now`` at the (unscaled) velocity."""
+        if self.velocity == "angle":
+            c, s = torch.cos(steps * vel[..., 0]), torch.sin(steps * vel[..., 0])
+            x, y = e_now[..., 0], e_now[..., 1]  # rotate back by steps · angle
+            return torch.stack([c * x + s * y, c * y - s * x], -1)
+        return e_now - steps * vel
+
     def encode(self, obs: torch.Tensor) -> torch.distributions.Normal:
-        """A point mass at ``[e(x_t), s · (e(x_t) − e(x_{t-1}))]``.
+        """A point mass at ``[e(x_t), s · (e(x_t) − e(x_{t-1}))]`` (or the angle form).
 
         :param obs: observations ``(..., F, H, W)``, uint8 or float in [0, 1]
         :return: Normal with batch shape ``(..., 2k)``
@@ -269,15 +301,15 @@ class FrameAE(WorldModel):
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """Pixel probabilities of the frames ``(..., F, H, W)``: the current frame from the
-        position code, the earlier ones from the position minus the scaled velocity (decoded at
+        position code, the earlier ones from the position moved back by the velocity (decoded at
         the pooled resolution, upsampled bilinearly).
 
-        :param z: latents ``(..., 2k)``
+        :param z: latents ``(..., latent_dim)``
         :return: probabilities
         """
         k, F = self.position_dim, self.obs_shape[0]
         e_now, vel = z[..., :k], z[..., k:] / self.velocity_scale
-        codes = torch.stack([e_now - (F - 1 - i) * vel for i in range(F)], -2)
+        codes = torch.stack([self._earlier_code(e_now, vel, F - 1 - i) for i in range(F)], -2)
         probs = torch.sigmoid(self._frame_logits(codes)).reshape(-1, F, *self.frame_shape)
         if self.downsample > 1:
             probs = nn.functional.interpolate(
@@ -404,8 +436,7 @@ class FrameAE(WorldModel):
             for i in range(0, len(data["obs"]), 2048)
         ]
         latents = {k: torch.cat([c[k] for c in chunks]) for k in chunks[0]}
-        n = 2 * self.position_dim
-        box = gym.spaces.Box(-np.inf, np.inf, (n,), np.float32)
+        box = gym.spaces.Box(-np.inf, np.inf, (self.latent_dim,), np.float32)
         latent_ds = TransitionDataset.from_tensors(
             obs=latents["obs"],
             next_obs=latents["next_obs"],
