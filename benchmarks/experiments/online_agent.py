@@ -1,6 +1,6 @@
 """MPCAgent with its defaults on a Gymnasium env, then SB3's evaluate_policy.
 
-NEP=10 python benchmarks/experiments/online_agent.py CartPole-v1 5000 ['{"json": "kwargs"}']
+NEP=10 [SEED=0] python benchmarks/experiments/online_agent.py CartPole-v1 5000 ['{"json": "kwargs"}']
 """
 
 import json
@@ -19,7 +19,8 @@ torch.set_num_threads(1)
 env_id, steps = sys.argv[1], int(sys.argv[2])
 kw = json.loads(sys.argv[3]) if len(sys.argv) > 3 else {}
 t = time.perf_counter()
-agent = MPCAgent("auto", env_id, seed=0, verbose=0, **kw)
+seed = int(os.environ.get("SEED", 0))
+agent = MPCAgent("auto", env_id, seed=seed, verbose=0, **kw)
 print("horizon", agent.horizon, "planner", agent.planner, agent.policy.planner)
 agent.learn(steps)
 tl = time.perf_counter() - t
@@ -29,4 +30,7 @@ t = time.perf_counter()
 n = int(os.environ.get("NEP", 10))
 mean, std = evaluate_policy(agent, ev_env, n_eval_episodes=n, deterministic=True)
 te = time.perf_counter() - t
-print(f"{env_id} {steps} {kw}: return {mean:.1f} ± {std:.1f}; learn {tl:.0f} s, eval {te:.0f} s")
+print("training returns", [round(e["r"]) for e in agent.ep_info_buffer])
+print(
+    f"{env_id} {steps} {kw} seed {seed}: return {mean:.1f} ± {std:.1f}; learn {tl:.0f} s, eval {te:.0f} s"
+)
