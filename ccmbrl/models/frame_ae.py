@@ -292,7 +292,7 @@ class FrameAE(WorldModel):
         """A point mass at ``[e(x_t), s · (e(x_t) − e(x_{t-1}))]`` (or the angle form).
 
         :param obs: observations ``(..., F, H, W)``, uint8 or float in [0, 1]
-        :return: Normal with batch shape ``(..., 2k)``
+        :return: Normal with batch shape ``(..., latent_dim)``
         """
         x = self.preprocess(obs)
         e = self.encode_frames(x[..., -2:, :, :])
