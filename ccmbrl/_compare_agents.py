@@ -3,6 +3,7 @@ budget-aware defaults (PPO's rollout sizes, replay buffer sizes, MPC's refit sch
 
 from __future__ import annotations
 
+import inspect
 from typing import Any
 
 from stable_baselines3 import DQN, PPO, SAC
@@ -38,10 +39,12 @@ def _sb3_defaults(name: str, total_timesteps: int, pixel: bool = True) -> dict[s
     return {"buffer_size": int(min(100_000, max(1_000, total_timesteps)))}
 
 
-def _mpc_defaults(total_timesteps: int, pixel: bool = True) -> dict[str, Any]:
-    # pixel envs: E2C refits up to every 1,000 steps; state envs: MPCAgent's own 400 / 200
-    cap_starts, cap_freq = (1_000, 1_000) if pixel else (400, 200)
-    learning_starts = int(min(cap_starts, total_timesteps // 2))
+def _mpc_defaults(total_timesteps: int) -> dict[str, Any]:
+    # MPCAgent's own schedule (the one the online benchmarks measured, pixels and state alike),
+    # shrunk for budgets too small to reach it: half the steps random, two refits after that
+    own = inspect.signature(MPCAgent).parameters
+    learning_starts = int(min(own["learning_starts"].default, total_timesteps // 2))
+    cap_freq = own["train_freq"].default
     return {
         "learning_starts": learning_starts,
         "train_freq": int(max(1, min(cap_freq, (total_timesteps - learning_starts) // 2 or 1))),
@@ -65,9 +68,9 @@ def _make_agent(
     """Build one agent with its training env; returns ``(agent, vec_env)``."""
     if algo == "MPC":
         env = make_vec_env(env_id, n_envs=1, seed=seed, env_kwargs=env_kwargs)
-        kwargs = {**_mpc_defaults(total_timesteps, pixel), **mpc_kwargs}
+        kwargs = {**_mpc_defaults(total_timesteps), **mpc_kwargs}
         return MPCAgent(
-            "E2C" if pixel else "MLP",
+            "auto",  # the agent's default model: the controlling pixel model, or MLP on state
             env,
             tensorboard_log=tensorboard_log,
             verbose=verbose,

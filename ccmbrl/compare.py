@@ -1,8 +1,8 @@
 """Compare MPCAgent with Stable-Baselines3's model-free agents on one env and one budget.
 
-The env is a pixel env (``ccmbrl/PixelPendulum-v1``: MPC learns an E2C model, SB3 agents use
-``CnnPolicy``) or a plain state env (``Pendulum-v1``: MPC learns an MLP world model with a reward
-head, SB3 agents use ``MlpPolicy``).
+The env is a pixel env (``ccmbrl/PixelPendulum-v1``: MPC learns the agent's default pixel model,
+SB3 agents use ``CnnPolicy``) or a plain state env (``Pendulum-v1``: MPC learns an MLP world
+model with a reward head, SB3 agents use ``MlpPolicy``).
 
 Every agent trains for the same number of env steps into one ``tensorboard_log`` root (run folders
 ``MPC_<N>``, ``PPO_<N>``, ``SAC_<N>`` / ``DQN_<N>``, and ``SAC-state_<N>`` / ``DQN-state_<N>``
@@ -141,7 +141,8 @@ def compare(
     """Train MPCAgent and SB3 agents for the same env-step budget and evaluate them.
 
     :param env_id: a pixel env id (``ccmbrl/PixelPendulum-v1``, ``ccmbrl/PixelCartPole-v1``, …):
-        MPC learns E2C and SB3 agents use ``CnnPolicy``; or a state env id (``Pendulum-v1``,
+        MPC learns the agent's default pixel model (``MPCAgent("auto", env)``) and SB3 agents use
+        ``CnnPolicy``; or a state env id (``Pendulum-v1``,
         ``CartPole-v1``, …): MPC learns an MLP world model with a reward head and SB3 agents use
         ``MlpPolicy`` with SB3's defaults (PPO's rollout sizes excepted, see below)
     :param total_timesteps: env steps each agent trains for

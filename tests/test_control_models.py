@@ -320,7 +320,7 @@ def test_frame_ae_bad_arguments():
     with pytest.raises(ValueError, match="frames >= 2"):
         FrameAE((1, 8, 8), 1)
     with pytest.raises(ValueError, match="position_dim=2"):
-        FrameAE((2, 8, 8), 1, position_dim=3)
+        FrameAE((2, 8, 8), 1, position_dim=3, circle=True)
     with pytest.raises(ValueError, match="latent_dim"):
         FrameAE((2, 8, 8), 1, latent_dim=3)
     with pytest.raises(ValueError, match="velocity='angle' needs circle=True"):
@@ -328,7 +328,7 @@ def test_frame_ae_bad_arguments():
     with pytest.raises(ValueError, match="velocity='spin' is unknown"):
         FrameAE((2, 8, 8), 1, velocity="spin")
     with pytest.raises(ValueError, match="latent_dim=4 must be position_dim \\+ 1 = 3"):
-        FrameAE((2, 8, 8), 1, velocity="angle", latent_dim=4)
+        FrameAE((2, 8, 8), 1, position_dim=2, circle=True, velocity="angle", latent_dim=4)
 
 
 # -- probes ---------------------------------------------------------------------------------------

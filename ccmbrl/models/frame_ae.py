@@ -81,9 +81,12 @@ class FrameAE(WorldModel):
     :param action_dim: model-side action size ``m``
     :param latent_dim: ``2 · position_dim``, or ``3`` with ``velocity="angle"`` (derived;
         accepted for a uniform interface)
-    :param position_dim: size ``k`` of the per-frame position code
+    :param position_dim: size ``k`` of the per-frame position code (default 4: a flat code with
+        room for two moving parts, the layout for an env whose geometry is not known)
     :param circle: project the position code onto the unit circle (``position_dim == 2``): the
-        configuration space of a pendulum-like rotor is S¹, so a flat code must fold or tear it
+        configuration space of a pendulum-like rotor is S¹, so a flat code must fold or tear it.
+        Off by default: it is a fact of an env with one rotor, set by its task
+        (``Task.pixel_model_kwargs``); a position on a circle cannot hold a translation
     :param velocity: how the latent holds the velocity: ``"difference"`` (the ``k``-vector
         ``e(x_t) − e(x_{t-1})``) or ``"angle"`` (``circle=True`` only: the one signed angle
         between the two codes on the circle, i.e. the rotor's angular velocity — the state's own
@@ -132,8 +135,8 @@ class FrameAE(WorldModel):
         action_dim: int,
         latent_dim: int | None = None,
         *,
-        position_dim: int = 2,
-        circle: bool = True,
+        position_dim: int = 4,
+        circle: bool = False,
         velocity: str = "difference",
         velocity_scale: float = 4.0,
         hidden: int = 256,
