@@ -6,6 +6,8 @@ horizon, goal image), its world model, policy and first plan (:func:`setup_model
 from __future__ import annotations
 
 import dataclasses
+import numbers
+import os
 from collections.abc import Sequence
 from typing import Any
 
@@ -18,14 +20,13 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 from ccmbrl.agents.buffer import attach_replay_buffer
 from ccmbrl.agents.policy import MPCPolicy
 from ccmbrl.envs import base_env_id, reset_to_state
-from ccmbrl.losses import ControllabilityLoss
-from ccmbrl.models import MODELS
+from ccmbrl.losses import ControllabilityLoss, check_beta
+from ccmbrl.models import MODELS, default_model_name
 from ccmbrl.models.base import WorldModel
+from ccmbrl.planning.objectives import check_cost_weight
 from ccmbrl.recipes import recipe
 from ccmbrl.tasks import TASKS
-
-#: The pixel world model ``MPCAgent(policy="auto")`` builds for image observations.
-DEFAULT_PIXEL_MODEL = "FrameAE"
+from ccmbrl.training import check_dataset_env
 
 
 def resolve_policy(policy: Any) -> tuple[type[BasePolicy], type[WorldModel] | None, Any]:
@@ -94,17 +95,12 @@ def probe_env(env: VecEnv) -> tuple[gym.Env, bool]:
     )
 
 
-def default_model_name(observation_space: spaces.Space) -> str:
-    """The world model ``MPCAgent(policy="auto")`` builds for an observation space.
-
-    :param observation_space: the env's observation space
-    :return: ``"MLP"`` for flat state observations ``(d,)``, the default pixel model for images
-    """
-    shape = getattr(observation_space, "shape", None) or ()
-    return "MLP" if len(shape) == 1 else DEFAULT_PIXEL_MODEL
-
-
 # -- arguments ---------------------------------------------------------------------------------
+def _is_real(value: Any) -> bool:
+    """Whether ``value`` is a real number of any type (``float``, ``np.float32``, …), not a bool."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
 def check_arguments(
     *,
     beta: Any,
@@ -115,8 +111,15 @@ def check_arguments(
     buffer_size: Any,
     horizon: Any,
     goal_state: Any,
+    learning_rate: Any = None,
+    tensorboard_log: Any = None,
+    cost_Q: Any = 1.0,
+    cost_R: Any = 0.01,
 ) -> None:
     """Refuse ``MPCAgent`` arguments out of range, with the fix in the message.
+
+    ``MPCAgent.load`` builds the agent through the constructor, so a saved agent's arguments
+    pass these checks too.
 
     :param beta: controllability weight (a finite number >= 0)
     :param learning_starts: random-action steps (an integer >= 0)
@@ -126,9 +129,29 @@ def check_arguments(
     :param buffer_size: replay buffer capacity (an integer >= 1)
     :param horizon: planning horizon (a whole number >= 1, or ``None``)
     :param goal_state: true state to steer to (a 1-D finite array, or ``None``)
+    :param learning_rate: a finite number > 0, a schedule (a callable of the progress
+        remaining), or ``None`` (the model's recipe)
+    :param tensorboard_log: log root folder (a ``str`` or ``os.PathLike``), or ``None``
+    :param cost_Q: latent weight of the quadratic cost (finite, positive semi-definite)
+    :param cost_R: action weight of the quadratic cost (finite, positive semi-definite)
     """
-    if not (isinstance(beta, (int, float)) and np.isfinite(beta) and beta >= 0):
-        raise ValueError(f"beta={beta!r} must be a finite number >= 0 (0 disables the term)")
+    check_beta(beta)
+    check_cost_weight(cost_Q, "cost_Q")
+    check_cost_weight(cost_R, "cost_R")
+    if not (
+        learning_rate is None
+        or callable(learning_rate)
+        or (_is_real(learning_rate) and np.isfinite(learning_rate) and learning_rate > 0)
+    ):
+        raise ValueError(
+            f"learning_rate={learning_rate!r} must be a finite number > 0 (e.g. 1e-3), a "
+            "schedule (a callable of the progress remaining), or None for the model's recipe"
+        )
+    if tensorboard_log is not None and not isinstance(tensorboard_log, (str, os.PathLike)):
+        raise ValueError(
+            f"tensorboard_log={tensorboard_log!r} must be a folder path (a str such as 'runs'), "
+            "or None for no TensorBoard log"
+        )
     for name, value, low in (
         ("learning_starts", learning_starts, 0),
         ("train_freq", train_freq, 1),
@@ -166,14 +189,15 @@ def with_controllability(beta: Any, plugins: Sequence[Any] | None) -> list[Any]:
     """
     plugins = list(plugins or [])
     has_controllability = any(isinstance(p, ControllabilityLoss) for p in plugins)
-    if has_controllability and float(beta) > 0:
+    beta = check_beta(beta)
+    if has_controllability and beta > 0:
         raise ValueError(
             f"beta={beta} and a ControllabilityLoss in plugins both set the regulariser: "
             "pass one of them"
         )
     if not has_controllability:
         # beta = 0 still logs controllability/* (measured without gradients)
-        plugins.append(ControllabilityLoss(beta=float(beta)))
+        plugins.append(ControllabilityLoss(beta=beta))
     return plugins
 
 
@@ -394,4 +418,6 @@ def setup_model(agent: Any) -> None:
     agent.policy = agent.policy.to(agent.device)
     # plan once from the goal latent so an unsupported action space fails here, clearly
     check_planner(agent.policy, agent.planner, agent.action_space)
+    if agent._seed_dataset is not None:  # e.g. MountainCar data handed to an Acrobot agent
+        check_dataset_env(agent._seed_dataset, agent.base_env_id)
     attach_replay_buffer(agent)

@@ -8,6 +8,9 @@ records in :mod:`ccmbrl.agents._logging` and its zips in :mod:`ccmbrl.agents._io
 
 from __future__ import annotations
 
+import numbers
+import os
+import warnings
 from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
 
@@ -18,10 +21,9 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from torchrl.data import TensorDictReplayBuffer
 
-from ccmbrl.agents._io import load_agent, save_agent, set_env_checked
+from ccmbrl.agents._io import load_agent, load_buffer, save_agent, save_buffer, set_env_checked
 from ccmbrl.agents._logging import dump_logs, warn_if_never_trained
-from ccmbrl.agents._setup import (  # noqa: F401  (DEFAULT_PIXEL_MODEL: importable from here too)
-    DEFAULT_PIXEL_MODEL,
+from ccmbrl.agents._setup import (
     check_arguments,
     check_spaces,
     resolve_policy,
@@ -37,6 +39,9 @@ from ccmbrl.recipes import train_model
 
 SelfMPCAgent = TypeVar("SelfMPCAgent", bound="MPCAgent")
 
+#: The first refit waits for this many transitions (one transition has no spread to normalise by).
+MIN_FIT_TRANSITIONS = 2
+
 
 class MPCAgent(BaseAlgorithm):
     """Model-based RL on SB3's API: learn a latent world model from pixels and act by MPC.
@@ -46,9 +51,9 @@ class MPCAgent(BaseAlgorithm):
     ``learning_starts`` steps, then refits the world model with :func:`ccmbrl.training.fit` on the
     replay buffer every ``train_freq`` steps and acts by planning towards the goal state's latent.
 
-    :param policy: the world model: ``"auto"`` (:func:`default_model_name`: ``"MLP"`` for state
-        observations, the default pixel model for images), a name from ``ccmbrl.models.MODELS``
-        (``"E2C"``, ``"MLP"``, …), a ``WorldModel`` subclass (built with
+    :param policy: the world model: ``"auto"`` (:func:`ccmbrl.models.default_model_name`:
+        ``"MLP"`` for state observations, the default pixel model for images), a name from
+        ``ccmbrl.models.MODELS`` (``"E2C"``, ``"MLP"``, …), a ``WorldModel`` subclass (built with
         ``for_spaces(observation_space, action_space, **policy_kwargs)``) or an instance
     :param env: the pixel env (a Gymnasium env, its id, or a VecEnv); ``None`` only for loading
     :param beta: controllability weight: shorthand for ``plugins=[ControllabilityLoss(beta)]``
@@ -141,7 +146,13 @@ class MPCAgent(BaseAlgorithm):
             buffer_size=buffer_size,
             horizon=horizon,
             goal_state=goal_state,
+            learning_rate=learning_rate,
+            tensorboard_log=tensorboard_log,
+            cost_Q=cost_Q,
+            cost_R=cost_R,
         )
+        if tensorboard_log is not None:
+            self.tensorboard_log = os.fspath(tensorboard_log)  # a str: the zip stores it as JSON
         self.world_model_class = model_class
         self.objective = objective
         self._world_model_init = model_instance
@@ -232,7 +243,9 @@ class MPCAgent(BaseAlgorithm):
         self.logger.record("train/buffer_size", len(dataset))
 
     def _should_fit(self) -> bool:
-        if self.num_timesteps < self.learning_starts or len(self.replay_buffer) == 0:
+        if self.num_timesteps < self.learning_starts:
+            return False
+        if len(self.replay_buffer) < MIN_FIT_TRANSITIONS:
             return False
         last = self._last_fit_timestep
         return last is None or self.num_timesteps - last >= self.train_freq
@@ -272,8 +285,18 @@ class MPCAgent(BaseAlgorithm):
         :param progress_bar: show a tqdm/rich progress bar
         :return: the trained agent
         """
+        if (
+            isinstance(total_timesteps, (bool, np.bool_))
+            or not isinstance(total_timesteps, numbers.Real)
+            or not float(total_timesteps).is_integer()
+            or total_timesteps < 0
+        ):
+            raise ValueError(
+                f"total_timesteps={total_timesteps!r} must be a whole number of env steps >= 0 "
+                "(e.g. learn(total_timesteps=10_000))"
+            )
         total_timesteps, callback = self._setup_learn(
-            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+            int(total_timesteps), callback, reset_num_timesteps, tb_log_name, progress_bar
         )
         warn_if_never_trained(total_timesteps, self.learning_starts)
         callback.on_training_start(locals(), globals())
@@ -302,10 +325,8 @@ class MPCAgent(BaseAlgorithm):
                 )
             new_obs, rewards, dones, infos = env.step(actions)
             self.num_timesteps += env.num_envs
-
-            callback.update_locals(locals())
-            if not callback.on_step():
-                break
+            # the step is stored before the callbacks run, so a CheckpointCallback zip and
+            # buffer at num_timesteps=n hold the n transitions taken so far (resumable as is)
             self._update_info_buffer(infos, dones)
             store_transitions(self, actions, new_obs, rewards, dones, infos)
             self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
@@ -314,6 +335,9 @@ class MPCAgent(BaseAlgorithm):
                     self._episode_num += 1
                     if log_interval is not None and self._episode_num % log_interval == 0:
                         self.dump_logs()
+            callback.update_locals(locals())
+            if not callback.on_step():
+                break
         if rollout_open:
             callback.on_rollout_end()
         callback.on_training_end()
@@ -333,17 +357,23 @@ class MPCAgent(BaseAlgorithm):
         set_env_checked(self, super().set_env, env, force_reset)
 
     def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
-        """Save the agent to SB3's zip, atomically (a temporary file renamed into place).
+        """Save the agent to SB3's zip layout, atomically, with no pickles in it.
 
-        A crash mid-save leaves the previous file intact. Besides SB3's members the zip holds
-        ``ccmbrl_agent.json``: a JSON form of every attribute SB3 pickles, so
-        ``load(path, safe=True)`` needs no unpickling. The replay buffer is not saved.
+        The members are SB3's (``data``, ``policy.pth``, ``pytorch_variables.pth``,
+        ``_stable_baselines3_version``, ``system_info.txt``), but ``data`` holds a JSON form of
+        every attribute SB3 would pickle (spaces, arrays, the world-model class, plugins,
+        episode statistics) and the world model is its JSON ``world_model_config`` plus its
+        weights in ``policy.pth``. An attribute with no JSON form (a custom plugin, a learning
+        rate schedule, an unregistered world-model class) raises a ``ValueError`` naming it and
+        the fix (e.g. ``exclude=["plugins"]`` here and ``plugins=...`` at :meth:`load`). A
+        crash mid-save leaves the previous file intact. The replay buffer is saved apart, by
+        :meth:`save_replay_buffer`.
 
         :param path: destination (``.zip`` added when there is no suffix) or a file object
         :param exclude: attribute names to leave out, in addition to the default ones
         :param include: attribute names to save even though they are excluded by default
         """
-        save_agent(self, super().save, path, exclude, include)
+        save_agent(self, path, exclude, include)
 
     @classmethod
     def load(  # type: ignore[override]
@@ -354,40 +384,84 @@ class MPCAgent(BaseAlgorithm):
         custom_objects: dict[str, Any] | None = None,
         print_system_info: bool = False,
         force_reset: bool = True,
-        safe: bool = False,
+        *,
+        allow_pickle: bool = False,
+        safe: bool | None = None,
         **kwargs: Any,
     ) -> SelfMPCAgent:
-        """Load an agent saved with :meth:`save` (SB3's zip); the replay buffer is not saved.
+        """Load an agent saved with :meth:`save`; by default nothing in the file is unpickled.
 
-        .. warning:: With ``safe=False`` (SB3's own ``load``) the zip's ``data`` member is
-           unpickled (cloudpickle), so a crafted file can run code: load only files you trust.
-           ``safe=True`` never unpickles — it rebuilds the agent from the zip's JSON entries and
-           ``policy.pth`` read with ``torch.load(weights_only=True)`` — and works for agents
-           saved by this :meth:`save` with built-in plugins and a constant learning rate
-           (``custom_objects`` and ``print_system_info`` are not used then).
+        The agent is rebuilt from the zip's JSON ``data`` and its ``.pth`` members read with
+        ``torch.load(weights_only=True)``, through the constructor, so its saved arguments pass
+        the checks a new agent's do; counters (``num_timesteps``, refits), episode statistics and
+        weights are restored, so ``learn(..., reset_num_timesteps=False)`` resumes (load the
+        replay buffer with :meth:`load_replay_buffer`). The zip is checked first (CRC of every
+        member, the members an agent needs), and an env of another base env than the agent's is
+        refused, even with identical spaces.
 
-        The zip is checked first (CRC of every member, the members an agent needs), and an env
-        of another base env than the agent's is refused, even with identical spaces.
+        .. warning:: A zip written by SB3's own ``save`` (or by an older ccmbrl for an agent with
+           a custom plugin or schedule) holds cloudpickled entries; unpickling a file can run code
+           from it, so such a zip is refused with a ``ValueError`` unless you pass
+           ``allow_pickle=True`` — only for files you trust — or pass the pickled values by name
+           in ``custom_objects``. Zips of this :meth:`save` never need it.
 
-        :param path: path (or file-like) of the zip
+        :param path: path (or seekable file object) of the zip
         :param env: env to run on; must have the saved observation and action spaces and base env
         :param device: torch device
-        :param custom_objects: objects replacing saved ones (SB3's semantics)
-        :param print_system_info: print the saving and current system info
+        :param custom_objects: values replacing saved attributes by name (SB3's semantics: the
+            saved entry is not decoded, so a pickled one is not unpickled)
+        :param print_system_info: print the saving and the current system's info
         :param force_reset: reset the env before the next ``learn``
-        :param safe: never unpickle (for files from an untrusted source)
-        :param kwargs: attributes to override after loading
+        :param allow_pickle: unpickle the zip's pickled entries: runs code from the file, so only
+            for trusted files (SB3 zips, old ccmbrl zips with custom objects)
+        :param safe: deprecated and ignored: loading never unpickles unless ``allow_pickle=True``
+            (``safe=False`` no longer unpickles; a ``DeprecationWarning`` says so)
+        :param kwargs: attributes or constructor arguments replacing saved ones (e.g.
+            ``plugins=[MyPlugin()]``, ``learning_rate=schedule``), checked as a new agent's
         :return: the loaded agent
         """
+        if safe is not None:
+            warnings.warn(
+                f"MPCAgent.load(safe={safe!r}) is deprecated and ignored: loading never "
+                "unpickles by default; pass allow_pickle=True only for a trusted SB3 zip "
+                "with pickled entries",
+                DeprecationWarning,
+                stacklevel=2,
+            )
         return load_agent(
             cls,
-            super().load,
             path,
-            safe,
             env=env,
             device=device,
             custom_objects=custom_objects,
             print_system_info=print_system_info,
             force_reset=force_reset,
+            allow_pickle=allow_pickle,
             **kwargs,
         )
+
+    # -- replay buffer (SB3's off-policy resume contract) --------------------------------------
+    def save_replay_buffer(self, path: str | os.PathLike) -> None:
+        """Save the replay buffer (SB3's ``save_replay_buffer``) as a dataset folder, no pickle.
+
+        The folder is a :class:`~ccmbrl.data.TransitionDataset` (written atomically, every array
+        checksummed), also readable by ``TransitionDataset.load``. ``CheckpointCallback(...,
+        save_replay_buffer=True)`` calls this with ``<prefix>_replay_buffer_<n>_steps.pkl``:
+        SB3's name, but a folder of raw arrays and a JSON header, not a pickle.
+
+        :param path: the folder to write (an existing dataset there is replaced)
+        """
+        save_buffer(self, path)
+
+    def load_replay_buffer(self, path: str | os.PathLike, truncate_last_traj: bool = True) -> None:
+        """Replace the replay buffer by one holding the transitions saved at ``path``.
+
+        Counterpart of :meth:`save_replay_buffer` (SB3's ``load_replay_buffer``): nothing is
+        unpickled, checksums are verified, and a buffer of another base env or other spaces
+        (or more transitions than ``buffer_size``) is refused with a ``ValueError``.
+
+        :param path: a folder written by :meth:`save_replay_buffer`
+        :param truncate_last_traj: accepted for SB3's signature; unused (it concerns
+            ``HerReplayBuffer`` only)
+        """
+        load_buffer(self, path)

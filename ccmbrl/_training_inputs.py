@@ -3,13 +3,22 @@ a model's loss (model → training), and that new data is of the env a model was
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping
 from typing import Any
 
+import gymnasium as gym
 import torch
 
 from ccmbrl.models.actions import space_action_dim, to_model_action
 from ccmbrl.models.base import WorldModel
+
+#: Rows of each array hashed into a dataset's fingerprint (evenly spaced, first and last included).
+_FINGERPRINT_ROWS = 64
+
+
+class NonFiniteLossError(FloatingPointError):
+    """Training produced a NaN/inf loss or gradient; the model keeps its last good parameters."""
 
 
 def _field(dataset: Any, name: str) -> Any:
@@ -65,6 +74,29 @@ def dataset_tensors(model: WorldModel, dataset: Any) -> dict[str, torch.Tensor]:
         if value is not None:
             out[name] = torch.as_tensor(value).reshape(len(obs))
     return out
+
+
+def data_fingerprint(data: Mapping[str, torch.Tensor], dataset: Any) -> str:
+    """A short BLAKE2b digest that tells one dataset from another of the same size: its length,
+    env id, array shapes and dtypes, and a fixed sample of rows of every array.
+
+    Cheap on any size (at most :data:`_FINGERPRINT_ROWS` rows per array are read, so a
+    memory-mapped dataset is not paged in); two datasets that differ only in rows outside the
+    sample get the same digest.
+
+    :param data: the tensors of :func:`dataset_tensors`
+    :param dataset: the dataset they came from (its ``env_id``)
+    :return: 16 hex digits
+    """
+    h = hashlib.blake2b(digest_size=8)
+    n = len(data["obs"])
+    h.update(f"{n}|{getattr(dataset, 'env_id', None)}".encode())
+    rows = torch.linspace(0, n - 1, min(n, _FINGERPRINT_ROWS)).round().long().unique()
+    for key in sorted(data):
+        x = data[key]
+        h.update(f"|{key}:{tuple(x.shape)}:{x.dtype}".encode())
+        h.update(x[rows].contiguous().cpu().numpy().tobytes())
+    return h.hexdigest()
 
 
 def model_loss(
@@ -125,20 +157,87 @@ def data_spec(dataset: Any) -> dict[str, Any] | None:
     return {"env_id": env_id, "base_env_id": base, "action_space": space_json, "dt": dt}
 
 
-def check_compatible(model: WorldModel, spec: dict[str, Any] | None) -> None:
-    """Refuse data of another env than the data ``model`` was trained on (``model.trained_on``)."""
-    prev = getattr(model, "trained_on", None)
-    if not isinstance(prev, Mapping) or spec is None:
-        return
-    for key, what in (
-        ("base_env_id", "env"),
-        ("action_space", "action space"),
-        ("dt", "time step"),
-    ):
-        old, new = prev.get(key), spec.get(key)
+def env_spec(env: gym.Env) -> dict[str, Any]:
+    """What a model for ``env`` is for, in the form of :func:`data_spec`: base env id, action
+    space and time step (the task's ``dt`` attribute), to compare with ``model.trained_on``.
+
+    :param env: a (pixel) Gymnasium env
+    :return: ``{"env_id", "base_env_id", "action_space", "dt"}``
+    """
+    from ccmbrl.data import space_to_json
+    from ccmbrl.envs import base_env_id
+    from ccmbrl.tasks import TASKS
+
+    spec = env.spec
+    try:
+        base = base_env_id(env)
+    except (TypeError, ValueError):
+        base = None
+    task = TASKS.get(base or "")
+    try:
+        space = space_to_json(env.action_space)
+    except TypeError:
+        space = None
+    return {
+        "env_id": None if spec is None else spec.id,
+        "base_env_id": base,
+        "action_space": space,
+        "dt": None if task is None else task.env_dt(env),
+    }
+
+
+#: What :func:`spec_mismatch` compares, with the words its messages use.
+_SPEC_KEYS = (("base_env_id", "env"), ("action_space", "action space"), ("dt", "time step"))
+
+
+def spec_mismatch(
+    trained_on: Mapping[str, Any] | None, spec: Mapping[str, Any] | None
+) -> tuple[str, str, Any, Any] | None:
+    """The first fact in which ``spec`` differs from ``trained_on``, or ``None`` when they agree
+    (a fact missing on either side is not compared).
+
+    :param trained_on: a model's ``trained_on`` (or any spec of :func:`data_spec` form)
+    :param spec: the spec to check, from :func:`data_spec` or :func:`env_spec`
+    :return: ``(key, words, old, new)``, e.g. ``("dt", "time step", 0.1, 0.05)``
+    """
+    if not isinstance(trained_on, Mapping) or not isinstance(spec, Mapping):
+        return None
+    for key, what in _SPEC_KEYS:
+        old, new = trained_on.get(key), spec.get(key)
         if old is not None and new is not None and old != new:
-            raise ValueError(
-                f"the model was trained on data of {what} {old!r} but this dataset's {what} is "
-                f"{new!r}: build a model for this env (e.g. E2C.for_env(...)), or set "
-                "model.trained_on = None to fine-tune across envs on purpose"
-            )
+            return key, what, old, new
+    return None
+
+
+def check_compatible(model: WorldModel, spec: dict[str, Any] | None) -> None:
+    """Refuse data of another env than the data ``model`` was trained on (``model.trained_on``).
+
+    :param model: the model (its ``trained_on``; ``None`` accepts any data)
+    :param spec: the dataset's :func:`data_spec`
+    """
+    found = spec_mismatch(getattr(model, "trained_on", None), spec)
+    if found is not None:
+        _, what, old, new = found
+        raise ValueError(
+            f"the model was trained on data of {what} {old!r} but this dataset's {what} is "
+            f"{new!r}: build a model for this env (e.g. E2C.for_env(...)), or set "
+            "model.trained_on = None to fine-tune across envs on purpose"
+        )
+
+
+def check_dataset_env(dataset: Any, env: str | gym.Env) -> None:
+    """Refuse a dataset recorded on another base env than ``env`` (e.g. MountainCar data for an
+    Acrobot agent: same spaces, other dynamics). A dataset that names no env is accepted.
+
+    :param dataset: a :class:`~ccmbrl.data.TransitionDataset`
+    :param env: the env (or its id, pixel or base) the data is meant for
+    """
+    want = env_spec(env)["base_env_id"] if isinstance(env, gym.Env) else _base_id(env)
+    spec = data_spec(dataset)
+    have = None if spec is None else spec.get("base_env_id")
+    if want is not None and have is not None and want != have:
+        raise ValueError(
+            f"the dataset was recorded on {have!r} (env id {spec.get('env_id')!r}) but is given "
+            f"for {want!r}: collect data on {want!r} (ccmbrl.data.collect), or pass an env of "
+            f"{have!r}"
+        )

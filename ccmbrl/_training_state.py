@@ -54,13 +54,69 @@ def _rng_state(gen: torch.Generator, device: torch.device) -> dict[str, Any]:
     return state
 
 
+def _plugin_config(plugin: Any) -> dict[str, Any]:
+    """What a plugin is, for ``resume`` to compare: its type and, where it has ``config()``,
+    its settings (e.g. β and the criterion of a ``ControllabilityLoss``)."""
+    config = plugin.config() if callable(getattr(plugin, "config", None)) else {}
+    return {"type": f"{type(plugin).__module__}.{type(plugin).__qualname__}", "config": config}
+
+
 def _plugin_state(plugin: Any) -> dict[str, Any]:
-    """A plugin's state: its ``state_dict()``, else its plain-valued attributes (e.g. auto-β)."""
+    """A plugin's identity (:func:`_plugin_config`) and state: its ``state_dict()``, else its
+    plain-valued attributes (e.g. auto-β)."""
+    out = _plugin_config(plugin)
     if callable(getattr(plugin, "state_dict", None)):
-        return {"state_dict": plugin.state_dict()}
+        return {**out, "state_dict": plugin.state_dict()}
     attrs = getattr(plugin, "__dict__", {})
     plain = (bool, int, float, str, type(None))
-    return {"attrs": {k: v for k, v in attrs.items() if isinstance(v, plain)}}
+    return {**out, "attrs": {k: v for k, v in attrs.items() if isinstance(v, plain)}}
+
+
+#: How a resume refusal names each setting of :func:`ccmbrl.training.fit`.
+_SETTING_WORDS = {"data": "dataset fingerprint"}
+
+
+def _check_same_run(
+    path: Any, state: dict[str, Any], settings: dict[str, Any], plugins: list[Any]
+) -> None:
+    """Refuse a resume with other data, settings or plugins than the checkpoint's, naming them.
+
+    Settings a checkpoint predates (it lacks the key) are not compared."""
+    saved = state["settings"]
+    changed = {k: (saved[k], v) for k, v in settings.items() if k in saved and saved[k] != v}
+    if changed:
+        diff = ", ".join(
+            f"{_SETTING_WORDS.get(k, k)}: saved {a!r}, now {b!r}" for k, (a, b) in changed.items()
+        )
+        what = "another dataset" if {"data", "n"} & set(changed) else "other settings"
+        raise ValueError(
+            f"cannot resume from {str(path)!r} with {what} ({diff}): resume with the "
+            "interrupted run's dataset and settings (or start afresh with init_from=)"
+        )
+    if len(state["plugins"]) != len(plugins):
+        raise ValueError(
+            f"{str(path)!r} was written with {len(state['plugins'])} plugins, not "
+            f"{len(plugins)}: resume with the same plugins"
+        )
+    for i, (plugin, saved_plugin) in enumerate(zip(plugins, state["plugins"])):
+        if "type" not in saved_plugin:  # a checkpoint from before plugins were recorded
+            continue
+        now = _plugin_config(plugin)
+        if saved_plugin["type"] != now["type"]:
+            raise ValueError(
+                f"{str(path)!r} was written with plugin {i} of type {saved_plugin['type']}, not "
+                f"{now['type']}: resume with the same plugins, in the same order"
+            )
+        old = saved_plugin.get("config") or {}
+        diff = {k: (old.get(k), v) for k, v in now["config"].items() if old.get(k) != v}
+        if diff:
+            text = ", ".join(f"{k}: saved {a!r}, now {b!r}" for k, (a, b) in diff.items())
+            name = type(plugin).__name__
+            raise ValueError(
+                f"cannot resume from {str(path)!r} with plugin {i} ({name}) set differently "
+                f"({text}): resume with the interrupted run's plugin settings, or start a new "
+                "run (fine-tune from the checkpoint with init_from=)"
+            )
 
 
 def read_resume(resume: str | os.PathLike, model: WorldModel) -> dict[str, Any]:
@@ -95,14 +151,7 @@ def restore(
     """Put the model, optimiser, RNGs and plugins back as they were after the saved epoch."""
     state, path = resumed["state"], resumed["path"]
     try:
-        saved = state["settings"]
-        changed = {k: (saved.get(k), v) for k, v in settings.items() if saved.get(k) != v}
-        if changed:
-            diff = ", ".join(f"{k}: saved {a!r}, now {b!r}" for k, (a, b) in changed.items())
-            raise ValueError(
-                f"cannot resume from {str(path)!r} with other settings ({diff}): resume with the "
-                "interrupted run's dataset and settings (or start afresh with init_from=)"
-            )
+        _check_same_run(path, state, settings, plugins)
         model.load_state_dict(resumed["state_dict"])
         model.to(device)
         optimizer.load_state_dict(state["optimizer"])
@@ -110,11 +159,6 @@ def restore(
         torch.set_rng_state(state["rng"]["torch"])
         if device.type == "cuda" and "cuda" in state["rng"]:
             torch.cuda.set_rng_state(state["rng"]["cuda"], device)
-        if len(state["plugins"]) != len(plugins):
-            raise ValueError(
-                f"{str(path)!r} was written with {len(state['plugins'])} plugins, not "
-                f"{len(plugins)}: resume with the same plugins"
-            )
         for plugin, saved_plugin in zip(plugins, state["plugins"]):
             if "state_dict" in saved_plugin:
                 plugin.load_state_dict(saved_plugin["state_dict"])

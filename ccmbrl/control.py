@@ -66,8 +66,10 @@ def log_det_gramian(A: torch.Tensor, B: torch.Tensor, eps: float = 1e-6) -> torc
     With one input (``m = 1``) ``C`` is square and ``ln det W = 2 ln|det C|``; the floor is applied
     on the singular values of ``C`` (``Σ ln(σᵢ² + eps)``, exactly ``ln det(W + eps·I)``), so an
     uncontrollable pair gives a finite value and gradient instead of ``-inf``. With ``m > 1`` a
-    Cholesky factor of ``W + eps·I`` is used. ``eps = 0`` gives the exact value (``-inf`` when the
-    pair is uncontrollable).
+    Cholesky factor of ``W + eps·I`` is used; where it fails (``W`` so large or so ill-conditioned
+    in float32 that ``W + eps·I`` is not numerically positive-definite) the whole batch falls back
+    to the singular values of ``C``, the same value computed without the factorisation. ``eps =
+    0`` gives the exact value (``-inf`` when the pair is uncontrollable).
 
     :param A: state matrices ``(..., n, n)``
     :param B: input matrices ``(..., n, m)``
@@ -85,7 +87,9 @@ def log_det_gramian(A: torch.Tensor, B: torch.Tensor, eps: float = 1e-6) -> torc
         return torch.log(s.square() + eps).sum(-1)
     W = C @ C.transpose(-1, -2)
     eye = torch.eye(n, dtype=W.dtype, device=W.device)
-    L = torch.linalg.cholesky(W + eps * eye)
+    L, failed = torch.linalg.cholesky_ex(W + eps * eye)
+    if bool((failed != 0).any()):  # not numerically positive-definite: use the SVD form
+        return torch.log(torch.linalg.svdvals(C).square() + eps).sum(-1)
     return 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
 
 

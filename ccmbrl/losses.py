@@ -12,20 +12,53 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Mapping
-from typing import Protocol
+from typing import Any, Literal, Protocol
 
 import torch
 
+from ccmbrl._training_inputs import NonFiniteLossError
 from ccmbrl.control import log_det_gramian, log_min_eig_gramian
 from ccmbrl.models.base import WorldModel
 
+__all__ = ["CRITERIA", "ControllabilityLoss", "LossPlugin", "check_beta"]
+
 CRITERIA = ("log_det", "log_min_eig")
+
+#: Keys :class:`ControllabilityLoss` logs on every batch.
+_CRITERION_KEYS = {
+    "log_det": "controllability/log_det_W",
+    "log_min_eig": "controllability/log_min_eig_W",
+}
 
 
 def _real(value: object, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise TypeError(f"{name}={value!r} must be a number")
     return float(value)
+
+
+def check_beta(value: object, *, allow_auto: bool = False) -> float | Literal["auto"]:
+    """The one check of a controllability weight β, for every entry point that takes one.
+
+    :param value: any real number (``0.5``, ``1``, ``np.float32(0.5)``; not ``bool``), finite and
+        ``>= 0``; or ``"auto"`` where the caller allows it
+    :param allow_auto: accept ``"auto"`` (dual ascent, :class:`ControllabilityLoss`)
+    :return: β as a float, or ``"auto"``
+    """
+    auto = " or 'auto'" if allow_auto else ""
+    if isinstance(value, str):
+        if allow_auto and value == "auto":
+            return "auto"
+        raise ValueError(f"beta={value!r} is not a number: pass a float >= 0{auto}")
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"beta={value!r} must be a float >= 0{auto}")
+    beta = float(value)
+    if not 0.0 <= beta < math.inf:
+        raise ValueError(
+            f"beta={value!r} must be a finite number >= 0 (β = 0 is the unconstrained "
+            f"baseline; the paper's values lie in [0, 5]){auto}"
+        )
+    return beta
 
 
 class LossPlugin(Protocol):
@@ -46,6 +79,13 @@ class ControllabilityLoss:
     batch's encoder means ``z`` and actions ``a``. Both criteria are logged every step, whichever
     one is trained on.
 
+    With β = 0 (a fixed β, not ``"auto"``) the plugin is only a diagnostic: no graph is built, the
+    criteria are measured on every ``log_every``-th training batch (the batches between log the
+    last measured figure; in eval mode, as in :func:`ccmbrl.training.evaluate`, every batch is
+    measured), and a measurement that fails (a linear-algebra error, a NaN) logs NaN instead of
+    stopping training. With β > 0 the term is part of the loss, so such a failure raises
+    :class:`~ccmbrl.training.NonFiniteLossError` naming β.
+
     With ``beta="auto"`` β follows dual ascent on the constraint ``mean ln det W ≥ target``:
     after each optimiser step (:meth:`after_step`, called by ``fit``)
     ``β ← clip(β + beta_lr·(target − mean ln det W), 0, beta_max)``, with the criterion of the
@@ -61,6 +101,8 @@ class ControllabilityLoss:
     :param beta_lr: dual step size η for ``beta="auto"``
     :param beta_init: starting β for ``beta="auto"``
     :param beta_max: upper bound on β for ``beta="auto"``
+    :param log_every: β = 0 only: measure the criteria on every ``log_every``-th training batch
+        (1: every batch)
     """
 
     def __init__(
@@ -73,6 +115,7 @@ class ControllabilityLoss:
         beta_lr: float = 0.01,
         beta_init: float = 0.0,
         beta_max: float = 100.0,
+        log_every: int = 10,
     ) -> None:
         if criterion not in CRITERIA:
             raise ValueError(f"criterion={criterion!r} is unknown: choose one of {CRITERIA}")
@@ -91,10 +134,13 @@ class ControllabilityLoss:
         for name, value in (("beta_lr", beta_lr), ("beta_init", beta_init), ("beta_max", beta_max)):
             if not math.isfinite(_real(value, name)):
                 raise ValueError(f"{name}={value!r} must be a finite number")
-        self.auto = isinstance(beta, str)
+        if isinstance(log_every, bool) or not isinstance(log_every, numbers.Integral):
+            raise TypeError(f"log_every={log_every!r} must be a whole number >= 1, e.g. 10")
+        if log_every < 1:
+            raise ValueError(f"log_every={log_every!r} must be >= 1 (1: measure every batch)")
+        checked = check_beta(beta, allow_auto=True)
+        self.auto = checked == "auto"
         if self.auto:
-            if beta != "auto":
-                raise ValueError(f"beta={beta!r} is not a number: pass a float >= 0 or 'auto'")
             if target is None:
                 raise ValueError("beta='auto' needs target=<the mean criterion to reach>, e.g. 0.0")
             if not (float(beta_lr) > 0.0 and 0.0 <= float(beta_init) <= float(beta_max)):
@@ -102,19 +148,35 @@ class ControllabilityLoss:
                     f"beta_lr={beta_lr} must be > 0 and 0 <= beta_init={beta_init} <= "
                     f"beta_max={beta_max}"
                 )
-            beta = float(beta_init)
-        elif isinstance(beta, bool) or not isinstance(beta, numbers.Real):
-            raise TypeError(f"beta={beta!r} must be a float >= 0 or 'auto'")
-        if not 0.0 <= float(beta) < math.inf:
-            raise ValueError(
-                f"beta={beta!r} must be a finite number >= 0 (β = 0 is the unconstrained "
-                "baseline; the paper's values lie in [0, 5]), or 'auto'"
-            )
-        self.beta = float(beta)
+            checked = float(beta_init)
+        self.beta = float(checked)
         self.criterion, self.jacobian, self.eps = criterion, jacobian, float(eps)
         self.target = None if target is None else float(target)
         self.beta_lr, self.beta_max = float(beta_lr), float(beta_max)
+        self.beta_init = float(beta_init)
+        self.log_every = int(log_every)
         self._last: float | None = None  # the trained criterion of the last batch (auto-β)
+        self._calls = 0  # training batches seen by the β = 0 diagnostic
+        self._logged_log_det = math.nan  # its last measured figures
+        self._logged_log_min_eig = math.nan
+
+    def config(self) -> dict[str, Any]:
+        """The constructor arguments that rebuild this plugin (JSON values): what a checkpoint
+        stores, and what ``resume`` must find unchanged.
+
+        :return: ``ControllabilityLoss(**config)`` keyword arguments
+        """
+        return {
+            "beta": "auto" if self.auto else self.beta,
+            "criterion": self.criterion,
+            "jacobian": self.jacobian,
+            "eps": self.eps,
+            "target": self.target,
+            "beta_lr": self.beta_lr,
+            "beta_init": self.beta_init,
+            "beta_max": self.beta_max,
+            "log_every": self.log_every,
+        }
 
     def linearize(self, model: WorldModel, z: torch.Tensor, a: torch.Tensor):
         """``(A, B)`` from the configured Jacobian source."""
@@ -135,26 +197,54 @@ class ControllabilityLoss:
         a = torch.as_tensor(batch["action"], dtype=z.dtype, device=z.device)
         info: dict[str, float] = {"controllability/beta": self.beta}
         if self.beta == 0.0 and not self.auto:
-            # β = 0: log the criteria without building a graph through them
-            with torch.no_grad():
-                A, B = self.linearize(model, z.detach(), a)
-                info.update(self._logged(A, B))
+            info.update(self._diagnostic(model, z, a))
             return z.new_zeros(()), info
-        A, B = self.linearize(model, z, a)
-        if self.criterion == "log_det":
-            value = log_det_gramian(A, B, eps=self.eps).mean()
+        try:
+            A, B = self.linearize(model, z, a)
+            value = self._criterion(self.criterion, A, B).mean()
+            other_name = "log_min_eig" if self.criterion == "log_det" else "log_det"
             with torch.no_grad():
-                other = log_min_eig_gramian(A, B, eps=self.eps).mean()
-            info["controllability/log_det_W"] = value.item()
-            info["controllability/log_min_eig_W"] = other.item()
-        else:
-            value = log_min_eig_gramian(A, B, eps=self.eps).mean()
-            with torch.no_grad():
-                other = log_det_gramian(A, B, eps=self.eps).mean()
-            info["controllability/log_min_eig_W"] = value.item()
-            info["controllability/log_det_W"] = other.item()
+                other = self._criterion(other_name, A, B).mean()
+        except (torch.linalg.LinAlgError, RuntimeError) as err:
+            raise NonFiniteLossError(
+                f"the controllability term (beta={self.beta:g}, criterion={self.criterion!r}) "
+                f"could not be computed ({type(err).__name__}: {_first_line(err)}): the model's "
+                "linearisation holds NaN/inf or is degenerate; lower beta or lr, or pass "
+                "max_grad_norm to fit"
+            ) from None
+        if not math.isfinite(value.item()):
+            raise NonFiniteLossError(
+                f"the controllability term (beta={self.beta:g}, criterion={self.criterion!r}) is "
+                f"{value.item()}: lower beta or lr, or pass max_grad_norm to fit"
+            )
+        info[_CRITERION_KEYS[self.criterion]] = value.item()
+        info[_CRITERION_KEYS[other_name]] = other.item()
         self._last = value.item()
         return -self.beta * value, info
+
+    def _criterion(self, name: str, A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+        fn = log_det_gramian if name == "log_det" else log_min_eig_gramian
+        return fn(A, B, eps=self.eps)
+
+    def _diagnostic(self, model: WorldModel, z: torch.Tensor, a: torch.Tensor) -> dict[str, float]:
+        """β = 0: both criteria without a graph, on every ``log_every``-th training batch; NaN
+        where they cannot be computed (a diagnostic never stops training)."""
+        measure = not model.training or self._calls % self.log_every == 0
+        if model.training:
+            self._calls += 1
+        if measure:
+            try:
+                with torch.no_grad():
+                    A, B = self.linearize(model, z.detach(), a)
+                    figures = [self._criterion(c, A, B).mean().item() for c in CRITERIA]
+            except (torch.linalg.LinAlgError, RuntimeError):
+                figures = [math.nan, math.nan]
+            figures = [f if math.isfinite(f) else math.nan for f in figures]
+            self._logged_log_det, self._logged_log_min_eig = figures
+        return {
+            _CRITERION_KEYS["log_det"]: self._logged_log_det,
+            _CRITERION_KEYS["log_min_eig"]: self._logged_log_min_eig,
+        }
 
     def after_step(self, model: WorldModel) -> None:
         """Auto-β's dual ascent on ``mean criterion ≥ target`` with the last batch's criterion,
@@ -167,15 +257,14 @@ class ControllabilityLoss:
             self.beta = min(max(self.beta + step, 0.0), self.beta_max)
             self._last = None
 
-    def _logged(self, A: torch.Tensor, B: torch.Tensor) -> dict[str, float]:
-        return {
-            "controllability/log_det_W": log_det_gramian(A, B, eps=self.eps).mean().item(),
-            "controllability/log_min_eig_W": log_min_eig_gramian(A, B, eps=self.eps).mean().item(),
-        }
-
     def __repr__(self) -> str:
         beta = f"'auto' (now {self.beta:.4g}, target {self.target})" if self.auto else self.beta
         return (
             f"ControllabilityLoss(beta={beta}, criterion={self.criterion!r}, "
             f"jacobian={self.jacobian!r}, eps={self.eps})"
         )
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__

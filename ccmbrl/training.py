@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import numbers
 import os
+import re
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
@@ -20,18 +21,38 @@ from stable_baselines3.common.logger import Image, Logger
 from stable_baselines3.common.utils import configure_logger
 from tqdm.auto import tqdm
 
-from ccmbrl._training_inputs import check_compatible, data_spec, dataset_tensors, model_loss
+from ccmbrl._training_inputs import (
+    NonFiniteLossError,
+    check_compatible,
+    check_dataset_env,
+    data_fingerprint,
+    data_spec,
+    dataset_tensors,
+    model_loss,
+)
 from ccmbrl._training_state import load_init, read_resume, restore, training_state
 from ccmbrl.models.base import WorldModel
 
-__all__ = ["NonFiniteLossError", "dataset_tensors", "evaluate", "fit", "model_loss"]
+__all__ = [
+    "NonFiniteLossError",
+    "check_dataset_env",
+    "dataset_tensors",
+    "evaluate",
+    "fit",
+    "model_loss",
+]
 
 #: Formats that cannot show images (SB3 raises on them otherwise).
 _NO_IMAGE_FORMATS = ("stdout", "log", "json", "csv")
 
+#: How torch's errors about NaN/inf values read ("non-finite values", "contains nan", "inf").
+_NUMERIC_WORDS = re.compile(r"\bnan\b|\binf\b|finite")
 
-class NonFiniteLossError(FloatingPointError):
-    """Training produced a NaN/inf loss or gradient; the model keeps its last good parameters."""
+
+def _is_numeric_failure(err: RuntimeError) -> bool:
+    """A linear-algebra failure or a torch error about NaN/inf values (not, e.g., a shape bug)."""
+    text = str(err).lower()
+    return isinstance(err, torch.linalg.LinAlgError) or bool(_NUMERIC_WORDS.search(text))
 
 
 def _whole(value: Any, name: str, example: str) -> int:
@@ -95,6 +116,10 @@ def fit(
 ) -> list[dict[str, float]]:
     """Train ``model`` on ``dataset`` with Adam on shuffled mini-batches, plus loss plugins.
 
+    A NaN/inf loss or gradient, or a linear-algebra failure inside the step (which too large
+    a step makes), raises :class:`NonFiniteLossError` naming ``lr``; the model keeps its last good
+    parameters.
+
     Each step: ``loss, info = model.loss(batch)``; each plugin adds ``plugin(model, batch, z)``
     (``z = info["_z"]``, the encoder means); the sum is minimised, and after the optimiser step
     every plugin with an ``after_step(model)`` method gets it called (auto-β's dual update).
@@ -119,8 +144,10 @@ def fit(
     :param init_from: a saved model's path, or a model, to fine-tune from (same class and config)
     :param resume: a ``checkpoint`` file of an interrupted run of the same call: training goes on
         after its last finished epoch and reaches the weights the uninterrupted run would have
-        (same seed, CPU); the returned history includes the earlier epochs. ``checkpoint``
-        defaults to this file
+        (same seed, CPU); the returned history includes the earlier epochs. Another dataset
+        (its size and a fingerprint of a sample of its rows), other settings, or plugins of
+        another type or configuration (``plugin.config()``, e.g. β) are refused, naming the
+        difference. ``checkpoint`` defaults to this file
     :param callback: ``callback(epoch, metrics, model)`` after every epoch; ``False`` stops
         training. A callback with an ``epoch_metrics(epoch, model) -> dict`` method also has those
         figures logged and kept in the history (e.g. :class:`ccmbrl.evaluation.ProbeCallback`)
@@ -186,6 +213,7 @@ def fit(
         "seed": None if seed is None else int(seed),
         "max_grad_norm": None if max_grad_norm is None else float(max_grad_norm),
         "plugins": len(plugins),
+        "data": data_fingerprint(data, dataset),
     }
 
     own_logger = logger is None and (tensorboard_log is not None or verbose >= 1)
@@ -221,27 +249,39 @@ def fit(
                 idx = perm[start : start + int(batch_size)]
                 # uint8 gathered per batch; the model converts to float inside (no float copy of N)
                 batch = {k: v[idx].to(device, non_blocking=True) for k, v in data.items()}
-                loss, info, z = model_loss(model, batch)
-                for plugin in plugins:
-                    p_loss, p_info = plugin(model, batch, z)
-                    loss = loss + p_loss
-                    info.update(p_info)
-                info["train/loss"] = loss.item()
-                info["train/grad_norm"] = float("nan")
                 optimizer.zero_grad(set_to_none=True)
-                if math.isfinite(info["train/loss"]):
-                    loss.backward()
-                    clip = float("inf") if max_grad_norm is None else float(max_grad_norm)
-                    grad_norm = torch.nn.utils.clip_grad_norm_(params, clip)
-                    info["train/grad_norm"] = grad_norm.item()
+                try:
+                    loss, info, z = model_loss(model, batch)
+                    for plugin in plugins:
+                        p_loss, p_info = plugin(model, batch, z)
+                        loss = loss + p_loss
+                        info.update(p_info)
+                    info["train/loss"] = loss.item()
+                    info["train/grad_norm"] = float("nan")
+                    if math.isfinite(info["train/loss"]):
+                        loss.backward()
+                        clip = float("inf") if max_grad_norm is None else float(max_grad_norm)
+                        grad_norm = torch.nn.utils.clip_grad_norm_(params, clip)
+                        info["train/grad_norm"] = grad_norm.item()
+                except RuntimeError as err:  # torch.linalg.LinAlgError is one
+                    if not _is_numeric_failure(err):
+                        raise
+                    first = (str(err).strip().splitlines() or [""])[0]
+                    raise NonFiniteLossError(
+                        f"the loss could not be computed at epoch {epoch}, update "
+                        f"{n_updates + 1} ({type(err).__name__}: {first}): the model's outputs "
+                        f"hold NaN/inf values, as too large a step makes them; the model keeps "
+                        f"its last good parameters: lower lr={lr!r} (e.g. lr=3e-4), or β, or "
+                        "pass max_grad_norm"
+                    ) from None
                 if not (
                     math.isfinite(info["train/loss"]) and math.isfinite(info["train/grad_norm"])
                 ):
                     terms = ", ".join(f"{k}={v:.4g}" for k, v in info.items())
                     raise NonFiniteLossError(
                         f"non-finite loss or gradient at epoch {epoch}, update {n_updates + 1} "
-                        f"({terms}); the model keeps its last good parameters: lower lr or β, "
-                        "or pass max_grad_norm"
+                        f"({terms}); the model keeps its last good parameters: lower "
+                        f"lr={lr!r} or β, or pass max_grad_norm"
                     )
                 torch._foreach_copy_(backup, [p.detach() for p in params])
                 optimizer.step()

@@ -72,13 +72,16 @@ def register_pixel_env(
     size: Sequence[int],
     frames: int = 2,
     renderer: str | Callable[..., np.ndarray] | None = None,
+    overwrite: bool = False,
     **kwargs: Any,
 ) -> None:
     """Register ``env_id`` as ``base_env_id`` observed through :class:`PixelObservation`.
 
     Dynamics, rewards, termination and time limit are the base id's. Works for any env
     registered with Gymnasium, a user's own included: without a renderer it must support
-    ``render_mode="rgb_array"``.
+    ``render_mode="rgb_array"``. The ``ccmbrl/`` namespace is the package's own and is refused;
+    an id registered already is refused unless this call repeats its registration exactly (a
+    rerun notebook cell) or ``overwrite=True`` replaces it on purpose.
 
     :param env_id: the new id, e.g. ``"my/PixelAcrobot-v0"``
     :param base_env_id: a registered Gymnasium id, e.g. ``"Acrobot-v1"``
@@ -86,8 +89,30 @@ def register_pixel_env(
     :param frames: number of stacked frames
     :param renderer: ``None`` (the env's own ``render()``), a callable ``(state, size) -> uint8
         (H, W)``, or a key of ``RENDERERS``
+    :param overwrite: replace an id registered already with other settings
     :param kwargs: default keyword arguments of the base env (``dt=`` too, where supported)
     """
+    if not isinstance(env_id, str) or not env_id:
+        raise TypeError(f"env_id={env_id!r} must be a non-empty string, e.g. 'my/PixelAcrobot-v0'")
+    if env_id.startswith("ccmbrl/"):
+        raise ValueError(
+            f"env_id={env_id!r} is in the ccmbrl/ namespace, which holds the built-in pixel envs: "
+            f"register it under your own, e.g. {'my/' + env_id.removeprefix('ccmbrl/')!r}"
+        )
+    _register(env_id, base_env_id, size, frames, renderer, overwrite=bool(overwrite), **kwargs)
+
+
+def _register(
+    env_id: str,
+    base_env_id: str,
+    size: Sequence[int],
+    frames: int,
+    renderer: str | Callable[..., np.ndarray] | None,
+    *,
+    overwrite: bool,
+    **kwargs: Any,
+) -> None:
+    """:func:`register_pixel_env` without the namespace rule (the built-ins use it)."""
     size = _check_image_size(size)
     frames = _check_frames(frames)
     if renderer is not None:
@@ -99,13 +124,26 @@ def register_pixel_env(
             f"base_env_id={base_env_id!r} is not a registered Gymnasium id ({e}): register the "
             "base env first with gymnasium.register"
         ) from None
+    env_kwargs = dict(
+        base_env_id=base_env_id, size=size, frames=frames, renderer=renderer, **kwargs
+    )
+    old = gym.registry.get(env_id)
+    if old is not None and not overwrite:
+        if old.entry_point is make_pixel_env and old.kwargs == env_kwargs:
+            return  # the same registration again: nothing changes
+        raise ValueError(
+            f"env_id={env_id!r} is registered already (with kwargs {old.kwargs}): pick a new "
+            "id, or pass overwrite=True to replace it"
+        )
+    if old is not None:
+        del gym.registry[env_id]  # gymnasium would warn about the override otherwise
     gym.register(
         id=env_id,
         entry_point=make_pixel_env,
         max_episode_steps=base_spec.max_episode_steps,
         reward_threshold=base_spec.reward_threshold,
         nondeterministic=base_spec.nondeterministic,
-        kwargs=dict(base_env_id=base_env_id, size=size, frames=frames, renderer=renderer, **kwargs),
+        kwargs=env_kwargs,
     )
 
 
@@ -119,4 +157,4 @@ BUILTIN_PIXEL_ENVS: dict[str, tuple[str, tuple[int, int]]] = {
 }
 
 for _env_id, (_base, _size) in BUILTIN_PIXEL_ENVS.items():
-    register_pixel_env(_env_id, _base, size=_size, frames=2, renderer=_base)
+    _register(_env_id, _base, _size, 2, _base, overwrite=False)

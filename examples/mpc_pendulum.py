@@ -50,12 +50,15 @@ def main() -> None:
     mean, std = evaluate_policy(agent, eval_env, n_eval_episodes=n, deterministic=True)
     print(f"evaluation return: {mean:.1f} ± {std:.1f} over {n} episodes")
 
-    agent.save(args.save)
-    loaded = MPCAgent.load(args.save, env=eval_env)
+    agent.save(args.save)  # SB3's zip layout, no pickles; the replay buffer is saved apart
+    agent.save_replay_buffer(f"{args.save}_buffer")  # a TransitionDataset folder
+    loaded = MPCAgent.load(args.save, env=eval_env)  # never unpickles: safe for others' files
+    loaded.load_replay_buffer(f"{args.save}_buffer")  # learn(n, reset_num_timesteps=False) resumes
     obs, _ = eval_env.reset(seed=0)
     a1, _ = agent.predict(obs, episode_start=[True], deterministic=True)
     a2, _ = loaded.predict(obs, episode_start=[True], deterministic=True)
     print(f"saved to {args.save}.zip; same first action after loading: {a1} == {a2}")
+    print(f"replay buffer: {len(loaded.replay_buffer)} transitions, in {args.save}_buffer/")
 
 
 if __name__ == "__main__":

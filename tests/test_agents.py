@@ -246,15 +246,27 @@ def test_sb3_tools_evaluate_eval_checkpoint_vec(tmp_path) -> None:
         log_path=str(tmp_path / "eval"),
         verbose=0,
     )
-    ckpt_cb = CheckpointCallback(save_freq=10, save_path=str(tmp_path / "ckpt"), name_prefix="mpc")
+    ckpt_cb = CheckpointCallback(
+        save_freq=10, save_path=str(tmp_path / "ckpt"), name_prefix="mpc", save_replay_buffer=True
+    )
     agent.learn(2 * EPISODE, callback=[eval_cb, ckpt_cb], progress_bar=True)
     assert agent.num_timesteps == 2 * EPISODE  # two envs: 24 VecEnv steps
     assert len(agent.replay_buffer) == 2 * EPISODE
     assert eval_cb.n_calls == EPISODE and np.isfinite(eval_cb.last_mean_reward)
     assert os.path.exists(tmp_path / "eval" / "evaluations.npz")
     saved = sorted(os.listdir(tmp_path / "ckpt"))
-    assert saved and saved[-1].endswith(".zip")
-    MPCAgent.load(tmp_path / "ckpt" / saved[-1], env=_env())
+    assert saved == [  # every 10 calls of two envs: at 20 and 40 steps
+        "mpc_20_steps.zip",
+        "mpc_40_steps.zip",
+        "mpc_replay_buffer_20_steps.pkl",
+        "mpc_replay_buffer_40_steps.pkl",
+    ]
+    loaded = MPCAgent.load(tmp_path / "ckpt" / "mpc_40_steps.zip", env=_env())
+    assert loaded.num_timesteps == 40
+    # the buffer "pkl" is a dataset folder (no pickle), holding the 40 steps taken so far
+    loaded.load_replay_buffer(tmp_path / "ckpt" / "mpc_replay_buffer_40_steps.pkl")
+    assert len(loaded.replay_buffer) == 40
+    assert torch.equal(loaded.buffer_dataset().obs, agent.buffer_dataset().obs[:40])
     mean, std = evaluate_policy(agent, Monitor(_env()), n_eval_episodes=1, deterministic=True)
     assert np.isfinite(mean) and std >= 0.0
 
@@ -366,3 +378,52 @@ def test_bad_cost_weights_are_reported_as_such() -> None:
         _agent(cost_Q=[1.0, float("nan")])
     with pytest.raises(ValueError, match="R="):
         _agent(cost_R=-1.0)
+
+
+# -- issue 21: argument types, tiny buffers, what save refuses ------------------------------------
+def test_real_number_types_and_learn_arguments(tmp_path) -> None:
+    agent = _agent(beta=np.float32(0.5), tensorboard_log=tmp_path / "tb")  # a Path is fine too
+    assert agent.beta == 0.5 and agent.plugins[0].beta == 0.5
+    assert agent.tensorboard_log == str(tmp_path / "tb")
+    with pytest.raises(TypeError, match="beta=True must be a float >= 0"):
+        _agent(beta=True)
+    with pytest.raises(ValueError, match="total_timesteps=-5 must be a whole number"):
+        agent.learn(-5)
+    with pytest.raises(ValueError, match="total_timesteps=2.5"):
+        agent.learn(2.5)
+    with pytest.raises(ValueError, match="tensorboard_log=5 must be a folder path"):
+        _agent(tensorboard_log=5)
+    with pytest.raises(ValueError, match="learning_rate='fast' must be a finite number > 0"):
+        _agent(learning_rate="fast")
+
+
+def test_learning_starts_zero_waits_for_two_transitions() -> None:
+    agent = MPCAgent(
+        "MLP", gym.make("Pendulum-v1"), learning_starts=0, horizon=2, seed=0, device="cpu",
+        planner_kwargs=dict(num_samples=8, num_elites=2), policy_kwargs=dict(hidden=16),
+    )  # fmt: skip
+    agent.learn(3)  # a fit on one transition has no spread to normalise by: it waits for two
+    assert agent.num_timesteps == 3 and agent._n_updates == 1 and agent._last_fit_timestep == 2
+    assert all(torch.isfinite(p).all() for p in agent.world_model.parameters())
+
+
+class _MyPlugin:
+    """A user's loss plugin: code, so it has no JSON form."""
+
+    def __call__(self, model, batch, z):
+        return torch.zeros(()), {}
+
+
+def test_save_refuses_what_has_no_json_form_and_load_takes_it_back(tmp_path) -> None:
+    agent = _agent(plugins=[_MyPlugin()])
+    path = tmp_path / "mpc.zip"
+    with pytest.raises(ValueError, match=r"attribute plugins=.*exclude=\['plugins'\]"):
+        agent.save(path)
+    assert not path.exists()
+    agent.save(path, exclude=["plugins"])
+    loaded = MPCAgent.load(path, env=_env(), plugins=[_MyPlugin()])
+    assert [type(p) for p in loaded.plugins] == [_MyPlugin]
+    with pytest.raises(ValueError, match="learning_rate=.*schedule"):
+        _agent(learning_rate=lambda progress: 1e-3 * progress).save(path)
+    with pytest.raises(ValueError, match=r"\['no_such_name'\].*not MPCAgent arguments"):
+        MPCAgent.load(path, no_such_name=1)

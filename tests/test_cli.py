@@ -43,7 +43,7 @@ def test_subcommand_help(capsys, name):
         (["sweep", "--env", "ccmbrl/PixelPendulum-v1", "--betas", "0,x", "--out", "{tmp}"],
          "is not a number"),
         (["sweep", "--env", "ccmbrl/PixelPendulum-v1", "--betas", "0,-1", "--out", "{tmp}"],
-         "≥ 0"),
+         ">= 0"),
         (["sweep", "--env", "ccmbrl/PixelPendulum-v1", "--out", "{file}/sub"], "cannot write"),
         (["demo", "--out", "{file}/sub"], "cannot write"),
         (["collect", "--env", "Nope-v0", "--out", "{tmp}/d"], "unknown env id"),
@@ -109,7 +109,9 @@ def test_train_at_beta_zero_still_logs_controllability(capsys, tmp_path):
     )  # fmt: skip
     assert code == 0, err
     last = json.loads(out.split("last epoch: ", 1)[1])
-    assert last["controllability/beta"] == 0.0 and "controllability/log_det_W" in last
+    # the default model (FrameAE) applies the plugin in its dynamics refit: keys "dynamics/..."
+    prefix = next(k for k in last if k.endswith("controllability/beta"))[: -len("beta")]
+    assert last[prefix + "beta"] == 0.0 and prefix + "log_det_W" in last
 
 
 def test_evaluate_takes_the_presets_scoring_settings():
@@ -174,7 +176,8 @@ def test_version(capsys):
 @pytest.mark.parametrize(
     "name, expected",
     [
-        ("train", ["(default: the recipe's)", "{models}", "(default: E2C)",
+        ("train", ["(default: the recipe's)", "{models}",
+                   "(default: the one MPCAgent builds for the env: FrameAE for pixels",
                    "--seed SEED", "seed of data", "ln λmin W", "(default: log_det)"]),
         ("evaluate", ["(default: the sweep preset's, with its settings)", "seed of the start"]),
         ("collect", ["{uniform,rollout}", "(default: uniform)", "(default: 15000)"]),

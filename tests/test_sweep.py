@@ -35,7 +35,7 @@ def finetune_sweep(tmp_path_factory):
 
 def test_parse_betas():
     assert parse_betas("0,0.0005,0.5,5") == [0.0, 0.0005, 0.5, 5.0]
-    for bad, msg in [("0,a", "not a number"), ("0,-1", "≥ 0"), ("0,0.5,0.5", "duplicates"),
+    for bad, msg in [("0,a", "not a number"), ("0,-1", ">= 0"), ("0,0.5,0.5", "duplicates"),
                      ("0,nan", "finite"), ("", "not a number")]:  # fmt: skip
         with pytest.raises(ValueError, match=msg):
             parse_betas(bad)
@@ -230,7 +230,7 @@ def test_run_sweep_rejects_bad_input(tmp_path):
         run_sweep(ENV, [0.0], out=tmp_path, protocol="nope")
     with pytest.raises(ValueError, match="backend"):
         run_sweep(ENV, [0.0], out=tmp_path, backend="slurm")
-    with pytest.raises(ValueError, match="≥ 0"):
+    with pytest.raises(ValueError, match=">= 0"):
         run_sweep(ENV, "0,-2", out=tmp_path)
 
 

@@ -23,6 +23,56 @@ from ccmbrl.cli.args import (
 DEMO_ENV = "ccmbrl/PixelPendulum-v1"
 
 
+def _beta_flag(value: float) -> float:
+    """``--beta`` through the one β check (:func:`ccmbrl.losses.check_beta`)."""
+    from ccmbrl.losses import check_beta
+
+    try:
+        return float(check_beta(value))
+    except (TypeError, ValueError) as err:
+        raise CLIError(f"--beta {value}: {err}") from None
+
+
+def _check_data_fits(trained_on: Any, data: Any, env_id: str, data_flag: str) -> None:
+    """Refuse ``--data`` recorded on another env or time step than ``--env`` gives, naming the
+    flag that fixes it (the library's own message names the Python fix)."""
+    from ccmbrl._training_inputs import data_spec, spec_mismatch
+
+    found = spec_mismatch(trained_on, data_spec(data))
+    if found is None:
+        return
+    key, what, env_value, data_value = found
+    fix = {
+        "dt": f"pass --env-kwarg dt={data_value} to train for the data's time step",
+        "base_env_id": "pass the --env the data was collected on",
+        "action_space": "pass the --env (and --env-kwarg) the data was collected with",
+    }[key]
+    raise CLIError(
+        f"{data_flag} was recorded with {what} {data_value!r} but --env {env_id} has {what} "
+        f"{env_value!r}: {fix}"
+    )
+
+
+def _check_model_fits(model: Any, env: Any, env_id: str, model_flag: str) -> None:
+    """Refuse scoring a model on an env of another base env or time step than it was trained
+    on, naming both and the flag to pass."""
+    from ccmbrl._training_inputs import env_spec, spec_mismatch
+
+    found = spec_mismatch(getattr(model, "trained_on", None), env_spec(env))
+    if found is None:
+        return
+    key, what, trained, now = found
+    fix = {
+        "dt": f"pass --env-kwarg dt={trained} to score it at the time step it was trained for",
+        "base_env_id": f"pass an --env of {trained!r}",
+        "action_space": "pass the --env (and --env-kwarg) it was trained with",
+    }[key]
+    raise CLIError(
+        f"{model_flag} was trained on {what} {trained!r} but --env {env_id} has {what} "
+        f"{now!r}: {fix}"
+    )
+
+
 def _sweep(args: argparse.Namespace, env_id: str, betas: list[float], out: Path, **kwargs) -> int:
     """Run :func:`ccmbrl.sweep.run_sweep` with the shared flags, then print its summary."""
     from ccmbrl.report import summary_table
@@ -67,7 +117,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.seed is not None:
         cfg.seed = args.seed
     if args.beta is not None:
-        cfg.beta = args.beta
+        cfg.beta = _beta_flag(args.beta)
     run_demo(out, cfg, progress_bar=not args.quiet, verbose=not args.quiet, threads=args.threads)
     return 0
 
@@ -92,13 +142,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from ccmbrl.data import TransitionDataset, collect
     from ccmbrl.losses import ControllabilityLoss
-    from ccmbrl.models import model_class
+    from ccmbrl.models import default_model_name, model_class
     from ccmbrl.recipes import train_model
 
     env_id = check_env_id(args.env)
     out = check_out_file(args.out)
-    if args.beta < 0 or not math.isfinite(args.beta):
-        raise CLIError(f"--beta {args.beta} must be a finite number ≥ 0")
+    beta = _beta_flag(args.beta)
     check_positive(args, "epochs", "batch_size", "n")
     if args.lr is not None and not (args.lr > 0 and math.isfinite(args.lr)):
         raise CLIError(f"--lr {args.lr} must be a finite number > 0, e.g. --lr 3e-4")
@@ -122,10 +171,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         ds = collect(env, args.n, sampler="uniform", seed=args.seed, progress_bar=not args.quiet)
     torch.manual_seed(args.seed)
-    model = model_class(args.model).for_env(env)
+    name = args.model or default_model_name(env.observation_space)  # the agent's default too
+    model = model_class(name).for_env(env)
     env.close()
+    if args.data:
+        _check_data_fits(model.trained_on, ds, env_id, f"--data {args.data!r}")
     # β = 0 keeps the plugin too (measured without gradients): every run logs controllability/*
-    plugins = [ControllabilityLoss(beta=args.beta, criterion=args.criterion)]
+    plugins = [ControllabilityLoss(beta=beta, criterion=args.criterion)]
     history = train_model(
         model,
         ds,
@@ -135,7 +187,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         lr=args.lr,
         seed=args.seed,
         tensorboard_log=args.tensorboard_log,
-        tb_log_name=f"{args.model}_beta{args.beta:g}",
+        tb_log_name=f"{name}_beta{beta:g}",
         init_from=init_from,
         checkpoint=ckpt,
         resume=resume,
@@ -191,6 +243,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     env = _make_env(env_id, args.env_kwarg)
     cfg = eval_config(args, env_id)
     model = None if args.model == "oracle" else load_model_arg(args.model, "--model")
+    if model is not None:
+        _check_model_fits(model, env, env_id, f"--model {args.model!r}")
     res = control_scores(cfg, env, model, seed=args.seed, progress_bar=not args.quiet)
     report = {k: v for k, v in res.items() if not k.endswith("_per_start")}
     if args.data and model is not None:

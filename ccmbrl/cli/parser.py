@@ -185,11 +185,11 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--n", type=int, default=15_000, help="transitions to collect without --data")
     sp.add_argument(
         "--model",
-        default="E2C",
         type=MODEL_NAMES.canonical,
         choices=MODEL_NAMES,
         metavar="MODEL",
-        help="registered world model, any case: %(choices)s",
+        help="registered world model, any case: %(choices)s (default: the one MPCAgent builds "
+        "for the env: FrameAE for pixels, MLP for states)",
     )
     sp.add_argument("--beta", type=float, default=0.0, help="controllability weight β ≥ 0")
     sp.add_argument(

@@ -25,6 +25,7 @@ from ccmbrl.evaluation.protocols import (
     quadratic_state_cost,
 )
 from ccmbrl.models.base import WorldModel
+from ccmbrl.planning.objectives import check_cost_weight
 from ccmbrl.tasks import get_task
 
 __all__ = ["Rollout", "evaluate_control", "evaluate_controller", "run_episode", "run_mpc"]
@@ -145,6 +146,8 @@ def evaluate_controller(
     :param progress_bar: show a tqdm bar over start states
     :return: means ``mpc_cost``, ``return``, ``time_in_goal`` and per-start lists ``*_per_start``
     """
+    check_cost_weight(state_Q, "state_Q")  # before any episode is run
+    check_cost_weight(state_R, "state_R")
     protocol = check_protocol(protocol, env)
     task = get_task(protocol.base_id)
     steps = int(steps or protocol.steps)

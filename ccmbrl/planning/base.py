@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import abc
 import math
+import os
 from collections.abc import Callable
 from functools import lru_cache
 from typing import Any, Protocol, TypeVar, runtime_checkable
@@ -100,14 +101,45 @@ def _space_kind(space: gym.Space) -> str:
 
 def _check_int(value: Any, name: str, low: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name}={value!r} must be an integer >= {low}")
+        hint = f" (write {int(value)}, not {value!r})" if _integral_float(value) else ""
+        raise ValueError(f"{name}={value!r} must be an integer >= {low}{hint}")
     return int(value)
+
+
+def _integral_float(value: Any) -> bool:
+    return isinstance(value, (float, np.floating)) and math.isfinite(value) and value == int(value)
 
 
 def _check_float(value: Any, name: str, low: float, high: float = math.inf) -> float:
     if not isinstance(value, (int, float, np.floating)) or not (low <= float(value) <= high):
         raise ValueError(f"{name}={value!r} must be a number in [{low}, {high}]")
     return float(value)
+
+
+#: The largest share of the machine's physical memory one :meth:`Planner.plan` call may take.
+MEMORY_FRACTION = 0.5
+
+#: float32 working copies per candidate step and dimension a sampling planner holds at its peak
+#: (measured: random shooting, CEM and MPPI peak at about 4 per latent and 6 per action
+#: dimension: candidates, noise, the rolled-out latents, their stack and the cost's terms;
+#: 8 per action leaves a margin).
+_COPIES_PER_LATENT, _COPIES_PER_ACTION = 4, 8
+
+
+@lru_cache(maxsize=1)
+def physical_memory() -> int | None:
+    """This machine's physical memory in bytes, or ``None`` where the OS does not say.
+
+    :return: bytes
+    """
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def _gb(n_bytes: float) -> str:
+    return f"{n_bytes / 2**30:.3g} GB"
 
 
 class Planner(abc.ABC):
@@ -137,6 +169,56 @@ class Planner(abc.ABC):
     def __repr__(self) -> str:
         args = ", ".join(f"{k}={v!r}" for k, v in vars(self).items() if not k.startswith("_"))
         return f"{type(self).__name__}({args})"
+
+    # -- the size guard, shared by every planner (their constructors and plan) -----------------
+    def _candidates(self) -> int:
+        """Candidate sequences rolled out together per batch row (samplers: ``num_samples``)."""
+        return int(getattr(self, "num_samples", 1))
+
+    def plan_bytes(self, rows: int, latent_dim: int, action_dim: int) -> tuple[int, str]:
+        """The memory one :meth:`plan` call takes at its peak, estimated, and how it is made up.
+
+        Samplers hold ``rows × num_samples × horizon`` candidate steps of float32 working
+        copies (:data:`_COPIES_PER_LATENT` per latent and :data:`_COPIES_PER_ACTION` per action
+        dimension); coloured noise (``noise_beta > 0``) adds a ``horizon × horizon`` float64
+        basis. Planners with other working sets (iLQR) override this.
+
+        :param rows: batch rows planned together
+        :param latent_dim: ``n``
+        :param action_dim: model-side action size ``m``
+        :return: ``(bytes, a formula naming the factors)``
+        """
+        H, S = self.horizon, self._candidates()
+        per_step = _COPIES_PER_LATENT * latent_dim + _COPIES_PER_ACTION * action_dim
+        total = 4 * rows * S * H * per_step
+        formula = (
+            f"{rows} rows × num_samples={S} × horizon={H} × ({_COPIES_PER_LATENT}·latent "
+            f"{latent_dim} + {_COPIES_PER_ACTION}·action {action_dim}) working copies × 4 bytes"
+        )
+        if float(getattr(self, "noise_beta", 0.0)) > 0.0 and H > 1:
+            total += 32 * H * (H + 2)  # _noise_basis: float64 and float32 copies, FFT scratch
+            formula += f" + coloured-noise basis horizon² × 32 bytes = {_gb(32 * H * (H + 2))}"
+        return total, formula
+
+    def _check_size(self, rows: int = 1, latent_dim: int = 1, action_dim: int = 1) -> None:
+        """Refuse a plan that would take more than :data:`MEMORY_FRACTION` of the machine's
+        memory, before allocating any of it (the constructors check the smallest problem,
+        :meth:`plan` the real one)."""
+        limit = physical_memory()
+        if limit is None:
+            return
+        total, limit = limit, int(limit * MEMORY_FRACTION)
+        need, formula = self.plan_bytes(rows, latent_dim, action_dim)
+        if need > limit:
+            size = f"horizon={self.horizon}"
+            if hasattr(self, "num_samples"):
+                size += f", num_samples={self._candidates()}"
+            raise ValueError(
+                f"{type(self).__name__}({size}) would need about {_gb(need)} per plan call "
+                f"({formula}), more than {_gb(limit)} ({MEMORY_FRACTION:.0%} of this machine's "
+                f"{_gb(total)}): lower "
+                "horizon (e.g. the task's default, 10 to 30 steps) or num_samples (hundreds)"
+            )
 
     @property
     def solution(self) -> torch.Tensor | None:
@@ -228,6 +310,7 @@ class Planner(abc.ABC):
             )
         if not torch.isfinite(z).all():
             raise ValueError("latents contain NaN or inf: check the observation and the encoder")
+        self._check_size(z.shape[0], model.latent_dim, m)
         with torch.no_grad():
             init = self._initial(z.shape[0], m, kind, device)
             seq = self._optimise(model, z, cost, init, kind)

@@ -57,6 +57,24 @@ class ILQR(Planner):
         if not steps or any(not (0.0 < s <= 1.0) for s in steps):
             raise ValueError(f"step_sizes={step_sizes!r} must be numbers in (0, 1]")
         self.step_sizes = steps
+        self._check_size()
+
+    def plan_bytes(self, rows: int, latent_dim: int, action_dim: int) -> tuple[int, str]:
+        """iLQR's working set: per step the linearisation ``(A, B)``, the Riccati terms and the
+        line search's candidates (see :meth:`Planner.plan_bytes`).
+
+        :param rows: batch rows planned together
+        :param latent_dim: ``n``
+        :param action_dim: ``m``
+        :return: ``(bytes, a formula naming the factors)``
+        """
+        H, n, m, L = self.horizon, latent_dim, action_dim, len(self.step_sizes)
+        per_step = 4 * (n + m) ** 2 + 2 * n * (n + m) + 4 * L * (n + m)
+        formula = (
+            f"{rows} rows × horizon={H} × (4·(latent {n} + action {m})² + 2·{n}·{n + m} + "
+            f"4·{L} step sizes·{n + m}) × 4 bytes"
+        )
+        return 4 * rows * H * per_step, formula
 
     def plan(
         self, model: LatentDynamics, z: Any, cost: CostFn, action_space: gym.Space

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["Objective", "QuadraticCost", "RewardObjective"]
+__all__ = ["Objective", "QuadraticCost", "RewardObjective", "check_cost_weight"]
 
 
 @runtime_checkable
@@ -38,8 +38,23 @@ def _tensor(value: Any) -> torch.Tensor:
     return torch.as_tensor(np.asarray(value, dtype=np.float32))
 
 
-def _weight(value: Any, name: str) -> torch.Tensor:
-    w = _tensor(value)
+def check_cost_weight(value: Any, name: str) -> torch.Tensor:
+    """A quadratic cost weight, checked: finite, and positive semi-definite (a scalar or diagonal
+    ``>= 0``, a square matrix whose symmetric part has no negative eigenvalue), so no planned
+    sequence is rewarded for growing without bound. The one check of ``Q`` / ``R`` weights
+    (:class:`QuadraticCost`, the agent's ``cost_Q`` / ``cost_R``, the evaluator's ``state_R``).
+
+    :param value: scalar, vector (a diagonal) or square matrix
+    :param name: the argument's name, for the message (e.g. ``"cost_R"``)
+    :return: the weight as a float32 tensor
+    """
+    try:
+        w = _tensor(value)
+    except (TypeError, ValueError) as err:
+        raise TypeError(
+            f"{name}={value!r} is not a number or an array of numbers ({err}): pass a scalar, "
+            "a vector (diagonal) or a square matrix"
+        ) from None
     if w.dim() > 2 or not torch.isfinite(w).all():
         raise ValueError(
             f"{name}={value!r} must be a finite scalar, vector (diagonal) or square matrix"
@@ -47,7 +62,18 @@ def _weight(value: Any, name: str) -> torch.Tensor:
     if w.dim() == 2 and w.shape[0] != w.shape[1]:
         raise ValueError(f"{name} has shape {tuple(w.shape)}: a weight matrix must be square")
     if w.dim() < 2 and (w < 0).any():
-        raise ValueError(f"{name}={value!r} must be non-negative")
+        raise ValueError(
+            f"{name}={value!r} must be non-negative: a negative weight rewards ever larger "
+            f"{'actions' if 'R' in name else 'distances'}; pass e.g. {name}=0.01"
+        )
+    if w.dim() == 2:
+        sym = 0.5 * (w + w.T).double()
+        low = float(torch.linalg.eigvalsh(sym).min()) if w.numel() else 0.0
+        if low < -1e-6 * max(1.0, float(sym.abs().max())):
+            raise ValueError(
+                f"{name}={value!r} is not positive semi-definite (smallest eigenvalue of its "
+                f"symmetric part {low:.4g}): pass a PSD matrix, e.g. a diagonal of weights >= 0"
+            )
     return w
 
 
@@ -91,8 +117,8 @@ class QuadraticCost(nn.Module):
                 "latent, e.g. model.encode(goal_obs).mean"
             )
         self.register_buffer("goal", goal)
-        self.register_buffer("Q", _weight(Q, "Q"))
-        self.register_buffer("R", _weight(R, "R"))
+        self.register_buffer("Q", check_cost_weight(Q, "Q"))
+        self.register_buffer("R", check_cost_weight(R, "R"))
 
     def _goal(self, z: torch.Tensor) -> torch.Tensor:
         g = self.goal.to(device=z.device, dtype=z.dtype)

@@ -36,6 +36,7 @@ class RandomShooting(Planner):
     ) -> None:
         super().__init__(horizon=horizon, seed=seed, warm_start=warm_start)
         self.num_samples = _check_int(num_samples, "num_samples")
+        self._check_size()
 
     def _optimise(self, model, z, cost, init, kind):
         B, H, m = init.shape
@@ -123,6 +124,7 @@ class CEM(Planner):
         self.population_decay = _check_float(population_decay, "population_decay", 1.0)
         self.return_best = bool(return_best)
         self._elites: torch.Tensor | None = None
+        self._check_size()
 
     def _forget(self) -> None:
         self._elites = None
@@ -233,6 +235,7 @@ class MPPI(Planner):
         self.noise_std = _check_float(noise_std, "noise_std", 0.0)
         self.iterations = _check_int(iterations, "iterations")
         self.noise_beta = _check_float(noise_beta, "noise_beta", 0.0, 10.0)
+        self._check_size()
 
     def _optimise(self, model, z, cost, init, kind):
         B, H, m = init.shape

@@ -8,10 +8,11 @@ planner and its settings, start count, original-space weights), so the CLI score
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
+
+from ccmbrl.losses import check_beta
 
 __all__ = [
     "PAPER_BETAS",
@@ -151,11 +152,7 @@ def parse_betas(text: str | Sequence[float]) -> list[float]:
             raise ValueError(
                 f"β value {item!r} is not a number: pass a comma-separated list like 0,0.05,0.5"
             ) from None
-        if not math.isfinite(b) or b < 0:
-            raise ValueError(
-                f"β value {item!r} must be a finite number ≥ 0 (β = 0 is the baseline)"
-            )
-        betas.append(b)
+        betas.append(check_beta(b))
     if not betas:
         raise ValueError("the β list is empty: pass e.g. --betas 0,0.5")
     if len(set(betas)) != len(betas):
