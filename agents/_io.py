@@ -161,7 +161,14 @@ def check_agent_zip(path: Any) -> set[str] | None:
         with zipfile.ZipFile(source) as z:
             names = set(z.namelist())
             bad = z.testzip()  # reads every member and checks its CRC-32
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as e:
+    except (
+        zipfile.BadZipFile,
+        zlib.error,
+        EOFError,
+        OSError,
+        ValueError,
+        NotImplementedError,
+    ) as e:
         raise ValueError(
             f"{label} is not a readable zip file ({type(e).__name__}: {e}): it is damaged or "
             "not an agent; pass a file written by MPCAgent.save"
@@ -342,9 +349,12 @@ def agent_data(agent: Any, exclude: Any = None, include: Any = None) -> dict[str
 
 
 def _write_zip(target: Any, data: dict[str, Any], agent: Any) -> None:
-    """SB3's zip layout (``save_util.save_to_zip_file``), with ``data`` already JSON."""
+    """SB3's zip layout (``save_util.save_to_zip_file``), with ``data`` already JSON.
+
+    Stored uncompressed, as SB3 does: deflating the weights took 90% of a save and won little
+    (float weights barely compress); every member still carries the zip's CRC-32."""
     _, torch_vars = agent._get_torch_save_params()
-    with zipfile.ZipFile(target, mode="w", compression=zipfile.ZIP_DEFLATED) as archive:
+    with zipfile.ZipFile(target, mode="w", compression=zipfile.ZIP_STORED) as archive:
         archive.writestr("data", json.dumps(data, indent=4))
         with archive.open("pytorch_variables.pth", mode="w", force_zip64=True) as f:
             torch.save({name: _attr(agent, name) for name in torch_vars or []}, f)

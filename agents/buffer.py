@@ -20,7 +20,7 @@ from gymnasium import spaces
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
-from ccmbrl._atomic import remove_stale_leftovers
+from ccmbrl._atomic import OwnerLock, remove_stale_leftovers
 from ccmbrl.data import TransitionDataset
 
 __all__ = [
@@ -28,6 +28,7 @@ __all__ = [
     "as_dataset",
     "attach_replay_buffer",
     "make_replay_buffer",
+    "remove_buffer_folder",
     "setup_buffer",
     "step_transitions",
     "store_transitions",
@@ -58,18 +59,41 @@ def _quiet_torchrl_storage_log() -> None:
 _quiet_torchrl_storage_log()
 
 
-#: Name prefix of the replay buffers' memmap folders (the owner's process id follows).
+#: Name prefix of the replay buffers' memmap folders (a random suffix follows).
 BUFFER_PREFIX = "ccmbrl_mpc_buffer_"
+
+#: This process's buffer folders and their owner locks (held while the folder is in use).
+_BUFFER_LOCKS: dict[str, OwnerLock] = {}
+
+
+def _release_buffer_lock(folder: str) -> None:
+    lock = _BUFFER_LOCKS.pop(folder, None)
+    if lock is not None:
+        lock.release()
+
+
+def remove_buffer_folder(folder: str | os.PathLike) -> None:
+    """Remove a folder made by :func:`make_replay_buffer` and drop its owner lock (idempotent).
+
+    :param folder: the folder :func:`make_replay_buffer` returned
+    """
+    shutil.rmtree(folder, ignore_errors=True)
+    _release_buffer_lock(str(folder))
 
 
 def make_replay_buffer(
     buffer_size: int, batch_size: int, root: str | os.PathLike | None = None
 ) -> tuple[TensorDictReplayBuffer, str]:
-    """A replay buffer memory-mapped in a new folder (the caller removes the folder).
+    """A replay buffer memory-mapped in a new folder, removed with the buffer (or earlier by
+    :func:`remove_buffer_folder`).
 
-    The folder is ``<root>/ccmbrl_mpc_buffer_pid<pid>_<random>``. A killed agent cannot remove
-    its folder, so the folders of processes that no longer run (and, for names without a process
-    id, ones untouched for an hour) are removed here first.
+    The folder is ``<root>/ccmbrl_mpc_buffer_<random>``. While it exists, this process holds
+    an exclusive ``flock`` on its lock file ``<root>/.ccmbrl_mpc_buffer_<random>.lock``
+    (dropped when the folder is removed or the process ends, also by ``kill -9``). A killed
+    agent cannot remove its folder, so folders whose lock can be taken are removed here first —
+    never judged by a process id, so the folders of agents in other containers (PID namespaces)
+    sharing ``root`` are left alone while they run. Folders of older ccmbrl versions
+    (``..._pid<pid>_...``, no lock file) are removed once untouched for an hour.
 
     :param buffer_size: capacity in transitions (the files are allocated on the first write)
     :param batch_size: the buffer's default sample size
@@ -79,9 +103,18 @@ def make_replay_buffer(
     root = Path(tempfile.gettempdir() if root is None else root)
     root.mkdir(parents=True, exist_ok=True)
     remove_stale_leftovers(root, [f"{BUFFER_PREFIX}*"])
-    folder = tempfile.mkdtemp(prefix=f"{BUFFER_PREFIX}pid{os.getpid()}_", dir=root)
-    storage = LazyMemmapStorage(int(buffer_size), scratch_dir=folder)
-    return TensorDictReplayBuffer(storage=storage, batch_size=int(batch_size)), folder
+    folder = root / f"{BUFFER_PREFIX}{os.urandom(8).hex()}"
+    lock = OwnerLock.acquire(folder)  # before the folder exists: it is never seen unowned
+    try:
+        folder.mkdir(mode=0o700)
+    except BaseException:
+        lock.release()
+        raise
+    _BUFFER_LOCKS[str(folder)] = lock
+    storage = LazyMemmapStorage(int(buffer_size), scratch_dir=str(folder))
+    buffer = TensorDictReplayBuffer(storage=storage, batch_size=int(batch_size))
+    weakref.finalize(buffer, remove_buffer_folder, str(folder))  # goes with the buffer
+    return buffer, str(folder)
 
 
 def transitions(
@@ -249,8 +282,8 @@ def setup_buffer(
     :return: ``(buffer, folder, cleanup)``
     """
     buffer, folder = make_replay_buffer(buffer_size, batch_size)
-    # Remove the memmap files with the agent (or at interpreter exit).
-    cleanup = weakref.finalize(owner, shutil.rmtree, folder, True)
+    # Remove the memmap files (and drop their lock) with the agent, or at interpreter exit.
+    cleanup = weakref.finalize(owner, remove_buffer_folder, folder)
     if dataset is not None:
         add_dataset(buffer, dataset, observation_space, action_space)
     return buffer, folder, cleanup

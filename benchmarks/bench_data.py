@@ -22,8 +22,10 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 from _common import write_result
+from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
 
 import ccmbrl
+from ccmbrl.agents import MPCAgent
 from ccmbrl.data import TransitionDataset, collect
 from ccmbrl.envs import PixelObservation, get_state_sampler, reset_to_state
 
@@ -54,6 +56,49 @@ def gym_chain_per_transition(n: int) -> float:
     return (time.perf_counter() - start) / n
 
 
+def raw_save_load(ds: TransitionDataset, folder: Path, repeats: int) -> tuple[float, float]:
+    """The raw formats' baseline: ``np.save`` of every array plus ``fsync`` (what a save must at
+    least do to be durable), and ``np.load`` reading them all back (what a verified load must at
+    least do: read every byte). Medians over ``repeats``."""
+    arrays = {k: v.numpy() for k, v in ds.td.items()}
+    folder.mkdir(parents=True, exist_ok=True)
+
+    def save() -> None:
+        for key, value in arrays.items():
+            with open(folder / f"{key}.npy", "wb") as f:
+                np.save(f, value)
+                f.flush()
+                os.fsync(f.fileno())
+
+    def load() -> None:
+        for key in arrays:
+            np.load(folder / f"{key}.npy")
+
+    return median_time(save, repeats), median_time(load, repeats)
+
+
+def agent_save_load(folder: Path, repeats: int) -> dict[str, float]:
+    """``MPCAgent.save`` / ``MPCAgent.load`` of the default pixel-pendulum agent against the raw
+    format of an SB3 zip holding the same content: SB3's own ``save_to_zip_file`` of the agent's
+    JSON data and policy weights, and ``load_from_zip_file`` reading them back (what any SB3 load
+    does before it builds anything). Medians."""
+    agent = MPCAgent(env="ccmbrl/PixelPendulum-v1", seed=0)
+    folder.mkdir(parents=True, exist_ok=True)
+    zip_path, raw_path = folder / "agent.zip", folder / "raw.zip"
+    agent.save(zip_path)
+    data, params, _ = load_from_zip_file(zip_path, print_system_info=False)
+
+    def raw_save() -> None:
+        save_to_zip_file(raw_path, data=data, params=params)
+
+    return {
+        "agent_save_s": median_time(lambda: agent.save(zip_path), repeats),
+        "agent_raw_save_s": median_time(raw_save, repeats),
+        "agent_load_s": median_time(lambda: MPCAgent.load(zip_path), repeats),
+        "agent_raw_load_s": median_time(lambda: load_from_zip_file(raw_path), repeats),
+    }
+
+
 def main() -> None:
     """Run the benchmark and write its JSON."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -72,7 +117,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         t_save = median_time(lambda: ds.save(Path(tmp) / "pendulum"), repeats)
         t_load = median_time(lambda: TransitionDataset.load(Path(tmp) / "pendulum"), repeats)
-        size_mb = sum(f.stat().st_size for f in (Path(tmp) / "pendulum").iterdir()) / 1e6
+        t_load_unverified = median_time(
+            lambda: TransitionDataset.load(Path(tmp) / "pendulum", verify=False), repeats
+        )
+        size_mb = sum(f.stat().st_size for f in (Path(tmp) / "pendulum").rglob("*.memmap")) / 1e6
+        raw_save, raw_load = raw_save_load(ds, Path(tmp) / "raw", repeats)
+        agent = agent_save_load(Path(tmp) / "agent", repeats)
 
     print(
         f"collect {n} uniform pendulum transitions: {t_collect:.3f} s wall, {cpu_collect:.3f} s "
@@ -81,7 +131,23 @@ def main() -> None:
     )
     print(f"naive loop through Gymnasium's render chain: {t_naive:.1f} s (extrapolated)")
     print(f"speedup: {t_naive / t_collect:.0f}x")
-    print(f"save {size_mb:.0f} MB: {t_save:.3f} s   load (memory-mapped): {t_load:.4f} s")
+    print(
+        f"save {size_mb:.0f} MB: {t_save:.3f} s vs raw np.save+fsync {raw_save:.3f} s "
+        f"({t_save / raw_save:.2f}x, target <= 2)"
+    )
+    print(
+        f"load, checksums verified: {t_load:.4f} s vs raw np.load {raw_load:.4f} s "
+        f"({t_load / raw_load:.2f}x, target <= 2); unverified (memory-mapped): "
+        f"{t_load_unverified:.4f} s"
+    )
+    a_save, a_load = agent["agent_save_s"], agent["agent_load_s"]
+    r_save, r_load = agent["agent_raw_save_s"], agent["agent_raw_load_s"]
+    print(
+        f"agent zip (default pixel-pendulum agent): save {a_save:.3f} s vs SB3's "
+        f"save_to_zip_file {r_save:.3f} s ({a_save / r_save:.2f}x, target <= 2); load {a_load:.3f}"
+        f" s vs load_from_zip_file {r_load:.3f} s ({a_load / r_load:.2f}x, target <= 2; the load "
+        "also rebuilds the agent through its constructor)"
+    )
 
     out = {
         "topic": "data",
@@ -101,6 +167,10 @@ def main() -> None:
             "speedup": t_naive / t_collect,
             "save_s": t_save,
             "load_s": t_load,
+            "load_unverified_s": t_load_unverified,
+            "raw_save_s": raw_save,
+            "raw_load_s": raw_load,
+            **agent,
             "dataset_mb": size_mb,
         },
         "summary": [
@@ -119,7 +189,21 @@ def main() -> None:
                 ok=bool(cpu_collect <= TARGET_S),
             ),
             dict(name="collect speedup vs gym chain loop", value=t_naive / t_collect, unit="x"),
-        ],
+            dict(
+                name="dataset save / raw np.save+fsync",
+                value=t_save / raw_save,
+                unit="x",
+                target="<= 2",
+                ok=bool(t_save <= 2 * raw_save),
+            ),
+            dict(
+                name="verified load / raw np.load",
+                value=t_load / raw_load,
+                unit="x",
+                target="<= 2",
+                ok=bool(t_load <= 2 * raw_load),
+            ),
+        ],  # fmt: skip
     }
     write_result("data", out)
 

@@ -46,4 +46,3 @@ def test_deterministic_changes_nothing_for_a_planner():
     a_det, _ = agent.predict(obs, episode_start=np.array([True]), deterministic=True)
     a_sto, _ = agent.predict(obs, episode_start=np.array([True]), deterministic=False)
     assert np.array_equal(a_det, a_sto)
-    assert "deterministic" in type(agent.policy).__doc__

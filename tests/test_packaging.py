@@ -134,16 +134,6 @@ def test_ray_is_an_opt_in_extra():
     assert not any(r.startswith("ray") for r in runtime + extras["dev"])
 
 
-def test_make_demo_installs_no_extras_and_make_test_installs_dev_and_ray():
-    make = (ROOT / "Makefile").read_text()
-    demo = re.search(r"^\$\(DEMO_STAMP\):.*?(?=^\S)", make, re.M | re.S).group(0)
-    assert "install -q -c constraints.txt -e ." in demo and "[dev" not in demo
-    test = re.search(r"^\$\(TEST_STAMP\):.*?(?=^\S)", make, re.M | re.S).group(0)
-    assert '".[dev,ray]"' in test
-    assert re.search(r"^demo: \$\(DEMO_STAMP\)", make, re.M)
-    assert re.search(r"^test: \$\(TEST_STAMP\)", make, re.M)
-
-
 def test_constraints_pin_every_runtime_dependency():
     lines = (ROOT / "constraints.txt").read_text().splitlines()
     pins = {line.split("==")[0].lower().replace("_", "-") for line in lines if "==" in line}

@@ -97,9 +97,9 @@ def test_resume_refuses_other_settings_and_plain_model_files(tmp_path):
 def test_cli_train_resume_continues_to_the_uninterrupted_weights(tmp_path, capsys):
     def train(*extra):
         argv = [
-            "train", "--env", "ccmbrl/PixelPendulum-v1", "--n", "48", "--batch-size", "16",
-            "--tensorboard-log", str(tmp_path / "runs"), "-q", *extra,
-        ]  # fmt: skip
+            "train", "--env", "ccmbrl/PixelPendulum-v1", "--model", "E2C", "--n", "48",
+            "--batch-size", "16", "--tensorboard-log", str(tmp_path / "runs"), "-q", *extra,
+        ]  # fmt: skip  (E2C: one fit; FrameAE's final save after its dynamics stage is a model)
         assert cli.main(argv) == 0, capsys.readouterr().err
 
     train("--epochs", "3", "--out", str(tmp_path / "ref.pt"))

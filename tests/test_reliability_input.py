@@ -207,12 +207,9 @@ def test_agent_refuses_an_env_of_another_base_env_with_the_same_spaces(tmp_path)
         agent.set_env(car)
     agent.set_env(gym.make("ccmbrl/PixelAcrobot-v1"))  # the same base env: fine
     agent.save(tmp_path / "acrobot.zip")
-    for safe in (False, True):
-        with pytest.raises(
-            ValueError, match="onto this env: the agent was trained on 'Acrobot-v1'"
-        ):
-            MPCAgent.load(tmp_path / "acrobot.zip", env=car, safe=safe)
-    loaded = MPCAgent.load(tmp_path / "acrobot.zip", env=acrobot, safe=True)
+    with pytest.raises(ValueError, match="onto this env: the agent was trained on 'Acrobot-v1'"):
+        MPCAgent.load(tmp_path / "acrobot.zip", env=car)
+    loaded = MPCAgent.load(tmp_path / "acrobot.zip", env=acrobot)
     assert loaded.base_env_id == "Acrobot-v1"
 
 

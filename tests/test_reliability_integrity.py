@@ -20,7 +20,7 @@ from stable_baselines3.common import save_util
 
 import ccmbrl  # noqa: F401
 from ccmbrl.agents import MPCAgent
-from ccmbrl.agents.buffer import make_replay_buffer
+from ccmbrl.agents.buffer import make_replay_buffer, remove_buffer_folder
 from ccmbrl.data import HEADER_NAME, TransitionDataset
 from ccmbrl.models import E2C, WorldModel
 
@@ -64,7 +64,7 @@ def _dead_pid() -> int:
 def test_dataset_flipped_byte_fails_its_checksum(tmp_path, key):
     path = _tiny().save(tmp_path / "ds")
     header = json.loads((path / HEADER_NAME).read_text())
-    assert header["checksums"][key].startswith("blake2b:")
+    assert header["checksums"][key].startswith("xxh3_128:")
     file = path / header["data_dir"] / f"{key}.memmap"
     _flip(file, file.stat().st_size // 2)
     with pytest.raises(ValueError, match=f"{key}.memmap.*fails its checksum"):
@@ -221,24 +221,28 @@ def test_concurrent_loads_never_see_a_missing_or_mixed_dataset(tmp_path):
 
 
 # -- leftovers of killed writers ----------------------------------------------------------------
-def test_save_removes_leftovers_of_dead_writers_only(tmp_path):
-    dead, alive = _dead_pid(), os.getppid()
+def test_save_removes_unowned_leftovers_and_old_style_ones_by_age(tmp_path):
+    """Leftovers without a held lock go; names of older versions (a pid, no lock) only by age."""
+    dead = _dead_pid()
     path = _tiny().save(tmp_path / "ds")
-    stale = [
-        tmp_path / f".ds.tmp-{dead}-0badcafe",
-        tmp_path / f".ds.old-{dead}-0badcafe",
-        path / f"v-{dead}-0badcafe",
-    ]
-    live = [tmp_path / f".ds.tmp-{alive}-00c0ffee", path / f"v-{alive}-00c0ffee"]
-    for p in stale + live:
+    unowned = [tmp_path / ".ds.tmp-0badcafe0badcafe", path / f"v-{'0b' * 12}"]
+    for p in unowned:  # a killed writer's: its lock file is there, but nobody holds it
         p.mkdir()
         (p / "obs.memmap").write_bytes(b"\0" * 8)
-    old_style = tmp_path / ".ds.tmp-1a2b3c4d"  # an older ccmbrl's name: no pid, so by age
-    old_style.mkdir()
-    os.utime(old_style, (time.time() - 7200, time.time() - 7200))
+        (p.parent / f".{p.name}.lock").write_bytes(b"")
+    orphan_lock = tmp_path / "..ds.tmp-00c0ffee00c0ffee.lock"  # its leftover already renamed
+    orphan_lock.write_bytes(b"")
+    recent_legacy = [tmp_path / f".ds.tmp-{dead}-0badcafe", path / f"v-{dead}-0badcafe"]
+    old_legacy = [tmp_path / f".ds.old-{dead}-00c0ffee", tmp_path / ".ds.tmp-1a2b3c4d"]
+    for p in recent_legacy + old_legacy:
+        p.mkdir()
+    for p in old_legacy:
+        os.utime(p, (time.time() - 7200, time.time() - 7200))
     _tiny(n=12).save(path)
-    assert not any(p.exists() for p in [*stale, old_style])
-    assert all(p.exists() for p in live)  # a running writer's work is left alone
+    assert not any(p.exists() for p in [*unowned, *old_legacy, orphan_lock])
+    assert not any((p.parent / f".{p.name}.lock").exists() for p in unowned)
+    # a dead pid in the name is not evidence: an older writer may run in another PID namespace
+    assert all(p.exists() for p in recent_legacy)
     assert len(TransitionDataset.load(path)) == 12
 
 
@@ -257,15 +261,19 @@ def test_version_one_datasets_still_load_and_are_replaced(tmp_path):
     assert len(TransitionDataset.load(folder)) == 10
 
 
-def test_replay_buffer_folders_of_dead_agents_are_removed(tmp_path):
-    dead = _dead_pid()
-    stale = tmp_path / f"ccmbrl_mpc_buffer_pid{dead}_abc"
-    stale.mkdir()
-    (stale / "obs.memmap").write_bytes(b"\0" * 8)
-    mine = tmp_path / f"ccmbrl_mpc_buffer_pid{os.getpid()}_def"
-    mine.mkdir()
-    _, folder = make_replay_buffer(8, 4, root=tmp_path)
-    assert Path(folder).parent == tmp_path and Path(folder).name.startswith(
-        f"ccmbrl_mpc_buffer_pid{os.getpid()}_"
-    )
-    assert not stale.exists() and mine.exists()
+def test_replay_buffer_folders_are_owned_by_a_lock(tmp_path):
+    legacy = tmp_path / f"ccmbrl_mpc_buffer_pid{_dead_pid()}_abc"  # older versions': by age
+    legacy.mkdir()
+    unowned = tmp_path / "ccmbrl_mpc_buffer_0badcafe"  # a killed agent's: lock file, no holder
+    unowned.mkdir()
+    (unowned / "obs.memmap").write_bytes(b"\0" * 8)
+    (tmp_path / ".ccmbrl_mpc_buffer_0badcafe.lock").write_bytes(b"")
+    buffer, folder = make_replay_buffer(8, 4, root=tmp_path)
+    assert Path(folder).parent == tmp_path and Path(folder).name.startswith("ccmbrl_mpc_buffer_")
+    assert not unowned.exists() and legacy.exists()
+    assert (tmp_path / f".{Path(folder).name}.lock").exists()
+    _, other = make_replay_buffer(8, 4, root=tmp_path)  # this process's live buffer stays
+    assert Path(folder).is_dir() and Path(other).is_dir()
+    remove_buffer_folder(folder)
+    assert not Path(folder).exists() and not (tmp_path / f".{Path(folder).name}.lock").exists()
+    del buffer

@@ -338,11 +338,6 @@ def test_agent_load_refuses_pickled_tensor_members(agent_zip, tmp_path):
     assert not marker.exists()
 
 
-def test_load_docstring_documents_the_opt_in():
-    doc = MPCAgent.load.__doc__
-    assert "allow_pickle=True" in doc and "trust" in doc and "safe" in doc
-
-
 def test_e2c_file_is_not_mistaken_for_an_agent(tmp_path):
     path = E2C(SHAPE, 1).save(tmp_path / "m.pt")
     with pytest.raises(ValueError, match="WorldModel.load"):

@@ -173,14 +173,17 @@ class TransitionDataset:
     def save(self, path: str | os.PathLike) -> Path:
         """Write the dataset to the directory ``path``; a reader never sees it missing or half-done.
 
-        The arrays go to a new version folder ``path/v-<pid>-<random>/`` (one raw
-        ``<key>.memmap`` file each, flushed to disk), then the JSON header
-        ``path/ccmbrl_dataset.json`` — which names that folder and holds a BLAKE2b checksum of
-        every array — is replaced atomically, and only then is the previous version removed. So
+        The arrays go to a new version folder ``path/v-<random>/`` (one raw ``<key>.memmap``
+        file each, flushed to disk), then the JSON header ``path/ccmbrl_dataset.json`` — which
+        names that folder, holds a SHA-256 checksum of every array and a BLAKE2b checksum of its
+        own content — is replaced atomically, and only then is the previous version removed. So
         a concurrent :meth:`load` gets the old or the new dataset, and a killed ``save`` leaves
-        the previous one intact; leftovers of killed writers are removed by the next ``save``.
-        A new ``path`` is built under a temporary name and renamed into place. An existing
-        dataset at ``path`` is replaced; anything else there is refused.
+        the previous one intact. Work in progress is owned through a ``flock`` held by the
+        writer (never judged by its process id), so concurrent writers — also in other
+        containers sharing the folder — never remove each other's work, and leftovers of killed
+        writers are removed by the next ``save``. A new ``path`` is built under a temporary name
+        and renamed into place. An existing dataset at ``path`` is replaced; anything else there
+        is refused, as is a ``path`` inside another saved dataset's folder.
 
         :param path: target directory
         :return: the directory written
@@ -193,12 +196,15 @@ class TransitionDataset:
 
         Nothing is unpickled: only the arrays the JSON header names are mapped, as raw bytes of
         the header's dtype and shape; any other entry in the folder (a pickle, an extra file) is
-        refused, as is a dtype, shape or name the header may not give. With ``verify`` every
-        array's BLAKE2b checksum is compared to the header's (a flipped byte is caught).
+        refused, as is a dtype, shape or name the header may not give, and a symbolic link for
+        the header, the version folder or an array. The header's own checksum is always
+        verified (a flipped bit in the env id, a space bound or ``meta`` is caught; headers
+        from before format 3 have none and load unverified). With ``verify`` every array's
+        checksum is compared to the header's too (a flipped byte is caught).
 
         :param path: a directory written by :meth:`save`
-        :param verify: check the arrays' checksums (reads each file once: about 0.2 s per 100 MB
-            on 2 cores)
+        :param verify: check the arrays' checksums (reads each file once, big arrays in
+            parallel threads: 0.03 to 0.06 s per 100 MB on 2 cores)
         :return: the dataset
         """
         path = Path(path)

@@ -4,6 +4,7 @@ BLAKE2b checksum), written atomically and read back without unpickling any objec
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import pickle
@@ -29,8 +30,8 @@ def _is_agent_zip(path: Path) -> bool:
     try:
         with zipfile.ZipFile(path) as z:
             names = set(z.namelist())
-    except (zipfile.BadZipFile, OSError):
-        return False
+    except (zipfile.BadZipFile, NotImplementedError, OSError, ValueError, EOFError):
+        return False  # not a readable zip (NotImplementedError: a damaged compression method)
     return "data" in names and "policy.pth" in names
 
 
@@ -120,6 +121,22 @@ def write_checkpoint(
     if training_state is not None:
         payload["training_state"] = dict(training_state)
     payload["checksum"] = f"{DIGEST}:{payload_digest(payload)}"
-    with atomic_open(path, "wb") as f:
-        torch.save(payload, f)
+    try:
+        with atomic_open(path, "wb") as f:
+            torch.save(payload, f)
+    except (OSError, RuntimeError) as e:
+        # torch's zip writer turns a failed write (a full disk) into
+        # "RuntimeError: [enforce fail at inline_container.cc] unexpected pos"; the OSError
+        # behind it is the exception's context
+        cause = e if isinstance(e, OSError) else e.__context__
+        if not isinstance(cause, OSError):
+            raise
+        code = cause.errno
+        what = os.strerror(code) if code else str(cause)
+        hint = "free some space" if code in (errno.ENOSPC, errno.EDQUOT) else "check the folder"
+        message = (
+            f"could not write the world model to {str(path)!r} ({what}): {hint} and save again; "
+            "the previous file there (if any) is intact, and no partial file was left"
+        )
+        raise (OSError(code, message) if code else OSError(message)) from e
     return path
