@@ -1,4 +1,9 @@
-"""MPCPolicy: an SB3 ``BasePolicy`` that acts by planning in a world model's latent space."""
+"""MPCPolicy: an SB3 ``BasePolicy`` that acts by planning in a world model's latent space.
+
+The planning itself is :class:`ccmbrl.planning.MPCController`'s (the same controller the
+evaluator's ``LatentMPC`` uses); this class adds SB3's API, input checks, and the goal
+observation and world model as saved state.
+"""
 
 from __future__ import annotations
 
@@ -11,10 +16,17 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 
 from ccmbrl.models.base import WorldModel, space_action_dim
-from ccmbrl.planning import QuadraticCost, RewardObjective, make_planner
+from ccmbrl.planning import (
+    DEFAULT_HORIZON,
+    OBJECTIVES,
+    MPCController,
+    QuadraticCost,
+    RewardObjective,
+    make_planner,
+    resolve_objective,
+)
 
-#: Planning objectives by name (``"auto"``: ``"return"`` for models with a reward head).
-OBJECTIVES = ("auto", "return", "quadratic")
+__all__ = ["OBJECTIVES", "MPCPolicy"]
 
 
 class MPCPolicy(BasePolicy):
@@ -22,8 +34,9 @@ class MPCPolicy(BasePolicy):
 
     The world model is the attribute ``world_model`` (a submodule), so SB3's format saves its
     weights in ``policy.pth``; the goal observation is the buffer ``goal_obs`` and is saved with
-    them. :meth:`_predict` encodes the (uint8, channel-first, not rescaled) observation to the
-    encoder mean, plans a sequence of actions against :attr:`cost` and returns the first action.
+    them. :meth:`_predict` encodes the (uint8, channel-first, not rescaled) observations to the
+    encoder mean and plans every env of the batch in one :class:`~ccmbrl.planning.MPCController`
+    call (:attr:`controller`) against :attr:`cost`, returning each first action.
 
     ``deterministic`` (of ``predict``, ``evaluate_policy``, ``EvalCallback``): MPC has no action
     distribution to sample from, so it changes nothing; every call returns the first action of the
@@ -62,7 +75,7 @@ class MPCPolicy(BasePolicy):
         *,
         world_model: WorldModel,
         planner: str = "cem",
-        horizon: int = 10,
+        horizon: int = DEFAULT_HORIZON,
         planner_kwargs: dict[str, Any] | None = None,
         cost_Q: float | np.ndarray = 1.0,
         cost_R: float | np.ndarray = 0.01,
@@ -95,13 +108,12 @@ class MPCPolicy(BasePolicy):
             )
         if not isinstance(horizon, (int, np.integer)) or int(horizon) < 1:
             raise ValueError(f"horizon={horizon!r} must be a positive integer number of steps")
-        if objective not in OBJECTIVES:
-            raise ValueError(f"objective={objective!r} is unknown: use one of {OBJECTIVES}")
-        if objective == "return" and not world_model.has_reward:
-            raise ValueError(
-                f"objective='return' needs a reward head, which {type(world_model).__name__} "
-                "does not have: use objective='quadratic' or a model with a reward head"
+        if not isinstance(objective, str):
+            raise TypeError(
+                f"objective={objective!r} must be one of {OBJECTIVES} (the policy saves its "
+                "objective by name)"
             )
+        resolve_objective(world_model, objective)  # fails here, before anything is built
         self.world_model = world_model
         self.objective = objective
         self.planner_name = str(planner)
@@ -120,9 +132,19 @@ class MPCPolicy(BasePolicy):
                     f"{observation_space.shape}: render the goal state with the env's renderer"
                 )
         self.register_buffer("goal_obs", goal)
-        self.planner = self._make_planner()
+        self._goal: torch.Tensor | None = None
+        self._goal_key: tuple | None = None
         self._cost: QuadraticCost | None = None
-        self._cost_key: tuple | None = None
+        #: the one MPC controller: model-env + planner + goal latent + warm start
+        self.controller = MPCController(
+            world_model,
+            self._make_planner(),
+            action_space,
+            objective=objective,
+            goal_latent=self._goal_latent,
+            cost_Q=cost_Q,
+            cost_R=cost_R,
+        )
 
     # -- planner and cost ----------------------------------------------------------------------
     def _make_planner(self) -> Any:
@@ -131,9 +153,14 @@ class MPCPolicy(BasePolicy):
             self.planner_name, horizon=self.horizon, seed=seed, **self.planner_kwargs
         )
 
+    @property
+    def planner(self) -> Any:
+        """The planner (the controller's optimiser; it keeps the warm start)."""
+        return self.controller.optimizer
+
     def reseed(self) -> None:
         """Forget every warm start and restart the planner's generator from its seed."""
-        self.planner.reset()
+        self.controller.reset()
 
     def _params_key(self) -> tuple:
         # In-place updates (optimiser steps, load_state_dict) bump each tensor's version counter,
@@ -147,27 +174,29 @@ class MPCPolicy(BasePolicy):
         return self._goal_latent()
 
     def _goal_latent(self) -> torch.Tensor:
-        with torch.no_grad():
-            return self.world_model.encode(self.goal_obs.unsqueeze(0)).mean[0].detach()
+        # The same tensor while weights and goal are unchanged: the controller rebuilds its
+        # quadratic cost only when this returns a new one.
+        key = self._params_key()
+        if self._goal is None or key != self._goal_key:
+            self._goal = self.controller.encode(self.goal_obs.unsqueeze(0))[0].detach()
+            self._goal_key = key
+        return self._goal
 
     @property
     def objective_name(self) -> str:
         """The objective in use: ``"return"`` or ``"quadratic"`` (``"auto"`` resolved)."""
-        if self.objective == "auto":
-            return "return" if self.world_model.has_reward else "quadratic"
-        return self.objective
+        return self.controller.objective_name
 
     @property
     def cost(self) -> QuadraticCost | RewardObjective:
         """What the planner minimises: the predicted return's negative, or the latent quadratic
         cost around the goal latent (rebuilt whenever the weights change)."""
-        if self.objective_name == "return":
-            return RewardObjective(self.world_model)
-        key = self._params_key()
-        if self._cost is None or key != self._cost_key:
-            self._cost = QuadraticCost(self._goal_latent(), Q=self.cost_Q, R=self.cost_R)
-            self._cost_key = key
-        return self._cost
+        cost = self.controller.objective
+        if isinstance(cost, QuadraticCost) and self._cost is not cost:
+            # kept as the submodule it has always been: saved policies hold its buffers
+            # (_cost.goal, _cost.Q, _cost.R), and loading matches state dicts exactly
+            self._cost = cost
+        return cost
 
     def set_goal_obs(self, goal_obs: np.ndarray) -> None:
         """Replace the goal observation (the cost follows on the next call).
@@ -229,15 +258,7 @@ class MPCPolicy(BasePolicy):
         :param episode_start: bool per env (or a single bool), ``None`` for no reset
         :param deterministic: unused (every full reset reseeds)
         """
-        if episode_start is None:
-            return
-        starts = np.asarray(episode_start, dtype=bool).reshape(-1)
-        if starts.size == 0 or not starts.any():
-            return
-        if starts.all():
-            self.reseed()
-        else:
-            self.planner.reset(mask=starts)
+        self.controller.reset_episodes(episode_start)
 
     def predict(
         self,
@@ -266,10 +287,8 @@ class MPCPolicy(BasePolicy):
             their own seeded generator
         :return: env actions ``(B, *action_shape)``
         """
-        with torch.no_grad():
-            z = self.world_model.encode(observation).mean
-        actions = self.planner.plan(self.world_model, z, self.cost, self.action_space)
-        return torch.as_tensor(np.asarray(actions))
+        _ = self.cost  # rebuilds the quadratic cost after training, as saved state
+        return torch.as_tensor(np.asarray(self.controller.act(observation)))
 
     def forward(self, obs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
         """Same as :meth:`_predict` (SB3 policies are callable).

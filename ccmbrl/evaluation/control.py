@@ -204,7 +204,8 @@ def evaluate_control(
 
     :param model: world model (or ``StateOracle``) the planner uses
     :param env: pixel env of the protocol's base env
-    :param planner: a planner (its horizon should match ``protocol.horizon``)
+    :param planner: a planner (its horizon should match the protocol's:
+        ``resolve_horizon(env, protocol.horizon)``)
     :param protocol: a :class:`Protocol` or a key of ``PROTOCOLS``
     :param latent_fn: ``(obs, info) -> latent``; default: the model's encoder
     :param cost: latent cost; default built from the protocol

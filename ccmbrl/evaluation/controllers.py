@@ -3,8 +3,9 @@
 A :class:`Controller` is ``reset(seed)`` at each episode start and ``act(obs, info)`` per step.
 Everything that is scored is one:
 
-- :class:`LatentMPC` — a planner on any world model's latent, built with the protocol's
-  goal-latent cost by :func:`mpc_controller`;
+- :class:`LatentMPC` — :class:`~ccmbrl.planning.MPCController` (a planner on any world model's
+  latent) as a controller of one env, built with the protocol's goal-latent cost by
+  :func:`mpc_controller`;
 - :func:`oracle_controller` — the planner on :class:`~ccmbrl.oracle.StateOracle`, whose latent is
   the true state (the one place the oracle's controller is built);
 - :class:`PolicyController` — anything with SB3's ``predict`` (``MPCPolicy``, ``MPCAgent``, PPO);
@@ -26,7 +27,13 @@ from ccmbrl.envs import base_env_id, reset_to_state
 from ccmbrl.evaluation.protocols import Protocol, check_protocol
 from ccmbrl.models.base import WorldModel
 from ccmbrl.oracle import StateOracle
-from ccmbrl.planning import Planner, QuadraticCost, RewardObjective, make_planner
+from ccmbrl.planning import (
+    MPCController,
+    Planner,
+    QuadraticCost,
+    make_planner,
+    resolve_horizon,
+)
 from ccmbrl.tasks import get_task
 
 __all__ = [
@@ -130,14 +137,19 @@ def oracle_cost(oracle: Any, env: gym.Env, protocol: str | Protocol) -> Quadrati
 # Controllers
 # ---------------------------------------------------------------------------------------------
 class LatentMPC:
-    """Receding-horizon MPC in a model's latent space: latent of the real observation, plan,
-    apply the first action.
+    """Receding-horizon MPC in a model's latent space as a :class:`Controller`: the latent of
+    the real observation, one :class:`~ccmbrl.planning.MPCController` step, its first action.
 
     :param model: the dynamics the planner rolls out (a world model or a ``StateOracle``)
     :param planner: a :class:`ccmbrl.planning.Planner`
-    :param objective: what the planner minimises (``QuadraticCost``, ``RewardObjective``)
+    :param objective: what the planner minimises: an objective (``QuadraticCost``,
+        ``RewardObjective``) or a name the controller resolves (``"auto"``, ``"return"``,
+        ``"quadratic"`` with ``goal_latent``)
     :param action_space: the env's action space
     :param latent_fn: ``(obs, info) -> (1, n)`` latent; default: ``model``'s encoder mean
+    :param goal_latent: the goal latent of ``objective="quadratic"``
+    :param cost_Q: latent weight of ``objective="quadratic"``
+    :param cost_R: action weight of ``objective="quadratic"``
     """
 
     def __init__(
@@ -148,10 +160,40 @@ class LatentMPC:
         action_space: gym.Space,
         *,
         latent_fn: LatentFn | None = None,
+        goal_latent: torch.Tensor | None = None,
+        cost_Q: Any = 1.0,
+        cost_R: Any = 0.01,
     ) -> None:
-        self.model, self.planner, self.objective = model, planner, objective
-        self.action_space = action_space
+        self.controller = MPCController(
+            model,
+            planner,
+            action_space,
+            objective=objective,
+            goal_latent=goal_latent,
+            cost_Q=cost_Q,
+            cost_R=cost_R,
+        )
         self.latent_fn = latent_fn or encoder_latent_fn(model)
+
+    @property
+    def model(self) -> Any:
+        """The dynamics planned with."""
+        return self.controller.model
+
+    @property
+    def planner(self) -> Planner:
+        """The optimiser (it keeps the warm start)."""
+        return self.controller.optimizer
+
+    @property
+    def objective(self) -> Any:
+        """What the planner minimises."""
+        return self.controller.objective
+
+    @property
+    def action_space(self) -> gym.Space:
+        """The env's action space."""
+        return self.controller.action_space
 
     def reset(self, seed: int | None = None) -> None:
         """Forget the warm start and restart the planner's generator from *its own* seed, so an
@@ -159,7 +201,7 @@ class LatentMPC:
 
         :param seed: unused (see above)
         """
-        self.planner.reset()
+        self.controller.reset()
 
     def act(self, obs: np.ndarray, info: dict) -> np.ndarray:
         """The first action of the plan from the observation's latent.
@@ -168,11 +210,7 @@ class LatentMPC:
         :param info: info (the oracle's latent is ``info["state"]``)
         :return: env action
         """
-        z = self.latent_fn(obs, info)
-        with torch.no_grad():
-            return np.asarray(self.planner.plan(self.model, z, self.objective, self.action_space))[
-                0
-            ]
+        return self.controller.plan(self.latent_fn(obs, info))[0]
 
 
 class PolicyController:
@@ -296,8 +334,9 @@ def oracle_controller(
 
     :param env: the pixel env (the oracle copies its physics: dt, masses, limits)
     :param protocol: the protocol (its horizon, ``q`` and ``r``)
-    :param planner: a planner, or a planner name (then built with the protocol's horizon,
-        ``seed=0`` and ``planner_kwargs``, which may override both)
+    :param planner: a planner, or a planner name (then built with the protocol's horizon as the
+        explicit override of :func:`~ccmbrl.planning.resolve_horizon`, ``seed=0`` and
+        ``planner_kwargs``, which may override both)
     :param objective: ``"quadratic"`` (:func:`oracle_cost`, the task's oracle weights),
         ``"return"`` (the env's true reward, ``RewardObjective(oracle)``), or an objective
     :param oracle: the ``StateOracle`` to plan with (default ``StateOracle(env=env)``)
@@ -307,22 +346,15 @@ def oracle_controller(
     protocol = check_protocol(protocol, env)
     oracle = StateOracle(env=env) if oracle is None else oracle
     if isinstance(planner, str):
-        planner = make_planner(
-            planner, **{"horizon": protocol.horizon, "seed": 0, **planner_kwargs}
-        )
+        horizon = resolve_horizon(env, protocol.horizon)
+        planner = make_planner(planner, **{"horizon": horizon, "seed": 0, **planner_kwargs})
     elif planner_kwargs:
         raise TypeError(
             f"planner arguments {sorted(planner_kwargs)} go with a planner name, not a "
             f"{type(planner).__name__} instance: configure the instance itself"
         )
-    if objective == "quadratic":
+    if objective == "quadratic":  # the task's oracle weights, not the protocol's plain q
         objective = oracle_cost(oracle, env, protocol)
-    elif objective == "return":
-        objective = RewardObjective(oracle)
-    elif isinstance(objective, str):
-        raise ValueError(
-            f"objective={objective!r} is unknown: use 'quadratic', 'return' or an objective"
-        )
     return LatentMPC(
         oracle, planner, objective, env.action_space, latent_fn=oracle_latent_fn(oracle)
     )
@@ -357,7 +389,16 @@ def mpc_controller(
             env, protocol, planner, objective="quadratic" if cost is None else cost, oracle=model
         )
     latent_fn = latent_fn or encoder_latent_fn(model)
-    if cost is None:
-        z_goal = goal_latent(env, get_task(protocol.base_id).goal(), latent_fn)
-        cost = QuadraticCost(z_goal, Q=protocol.q, R=protocol.r)
-    return LatentMPC(model, planner, cost, env.action_space, latent_fn=latent_fn)
+    if cost is not None:
+        return LatentMPC(model, planner, cost, env.action_space, latent_fn=latent_fn)
+    z_goal = goal_latent(env, get_task(protocol.base_id).goal(), latent_fn)
+    return LatentMPC(
+        model,
+        planner,
+        "quadratic",
+        env.action_space,
+        latent_fn=latent_fn,
+        goal_latent=z_goal,
+        cost_Q=protocol.q,
+        cost_R=protocol.r,
+    )

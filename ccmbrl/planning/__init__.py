@@ -1,31 +1,49 @@
-"""Model-predictive control in a model's latent space: objectives, planners, one interface.
+"""Model-predictive control in a model's latent space, split as mbrl-lib splits it.
 
-Split as mbrl-lib splits it: :mod:`~ccmbrl.planning.objectives` (what is minimised),
-:mod:`~ccmbrl.planning.base` (the :class:`Planner` interface, the registry),
-:mod:`~ccmbrl.planning.sampling` (random shooting, CEM / iCEM, MPPI) and
-:mod:`~ccmbrl.planning.ilqr`.
+- :mod:`~ccmbrl.planning.model_env` — :class:`LatentModelEnv`: the model, the objective, the
+  env ↔ model action codec and the one latent rollout;
+- :mod:`~ccmbrl.planning.objectives` — what is minimised (:class:`QuadraticCost`,
+  :class:`RewardObjective`);
+- :mod:`~ccmbrl.planning.base`, :mod:`~ccmbrl.planning.sampling`, :mod:`~ccmbrl.planning.ilqr`
+  — the optimisers (:class:`Planner`: random shooting, CEM / iCEM, MPPI, iLQR) over a cost
+  function of action sequences, and their registry;
+- :mod:`~ccmbrl.planning.mpc` — :class:`MPCController`: model-env + optimiser + goal + warm
+  start, on a batch; :mod:`~ccmbrl.planning.horizon` — :func:`resolve_horizon`.
 """
 
 from ccmbrl.oracle import StateOracle, default_horizon, goal_state_for
 from ccmbrl.planning.base import (
     PLANNERS,
-    LatentDynamics,
     Planner,
     colored_noise,
     make_planner,
     register_planner,
 )
+from ccmbrl.planning.horizon import DEFAULT_HORIZON, resolve_horizon
 from ccmbrl.planning.ilqr import ILQR
+from ccmbrl.planning.model_env import (
+    LatentDynamics,
+    LatentModelEnv,
+    LocalDynamics,
+    ModelActionSpace,
+)
+from ccmbrl.planning.mpc import OBJECTIVES, MPCController, resolve_objective
 from ccmbrl.planning.objectives import Objective, QuadraticCost, RewardObjective
 from ccmbrl.planning.sampling import CEM, ICEM, MPPI, RandomShooting
 
 __all__ = [
     "CEM",
+    "DEFAULT_HORIZON",
     "ICEM",
     "ILQR",
     "MPPI",
+    "OBJECTIVES",
     "PLANNERS",
     "LatentDynamics",
+    "LatentModelEnv",
+    "LocalDynamics",
+    "MPCController",
+    "ModelActionSpace",
     "Objective",
     "Planner",
     "QuadraticCost",
@@ -37,4 +55,6 @@ __all__ = [
     "goal_state_for",
     "make_planner",
     "register_planner",
+    "resolve_horizon",
+    "resolve_objective",
 ]

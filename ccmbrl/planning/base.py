@@ -1,9 +1,13 @@
-"""The planner interface: receding-horizon optimisation of model-space action sequences.
+"""The optimiser interface: a planner optimises sequences of model-space actions.
 
-Every planner optimises ``horizon`` model-space actions (Box scaled to [-1, 1], Discrete one-hot)
-through ``model.transition`` against an objective and returns the first action of its solution as
-env actions. Candidates are batched tensors: the only Python loops are over the horizon and the
-optimiser's iterations. Planners see the dynamics only through :class:`LatentDynamics`.
+A :class:`Planner` is a pure optimiser (mbrl-lib's ``Optimizer``): :meth:`Planner.optimize`
+minimises a cost function of ``(B, S, horizon, m)`` candidate sequences inside a
+:class:`~ccmbrl.planning.model_env.ModelActionSpace` (the box [-1, 1]^m, or one-hot choices) and
+keeps the result as its warm start. It never sees the model, the env or its action space: the
+rollout, the objective and the action conversion belong to the
+:class:`~ccmbrl.planning.model_env.LatentModelEnv`, the receding-horizon loop to the
+:class:`~ccmbrl.planning.mpc.MPCController`. Candidates are batched tensors: the only Python
+loops are over the horizon and the optimiser's iterations.
 """
 
 from __future__ import annotations
@@ -13,33 +17,31 @@ import math
 import os
 from collections.abc import Callable
 from functools import lru_cache
-from typing import Any, Protocol, TypeVar, runtime_checkable
+from typing import Any, TypeVar
 
 import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
 
-from ccmbrl.models.base import from_model_action, space_action_dim
+from ccmbrl.planning.horizon import DEFAULT_HORIZON
+from ccmbrl.planning.model_env import (
+    CostFn,
+    LatentDynamics,
+    LatentModelEnv,
+    LocalDynamics,
+    ModelActionSpace,
+)
 
-CostFn = Callable[..., torch.Tensor]
-
-
-@runtime_checkable
-class LatentDynamics(Protocol):
-    """All a planner needs of a model: sizes, ``transition`` and (iLQR) ``linearize``."""
-
-    action_dim: int
-    latent_dim: int
-
-    def transition(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor: ...
-
-    def linearize(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]: ...
-
-
-def _device(model: Any) -> torch.device:
-    device = getattr(model, "device", None)
-    return device if isinstance(device, torch.device) else torch.device("cpu")
+__all__ = [
+    "PLANNERS",
+    "CostFn",
+    "LatentDynamics",
+    "Planner",
+    "colored_noise",
+    "make_planner",
+    "register_planner",
+]
 
 
 @lru_cache(maxsize=64)
@@ -83,22 +85,6 @@ def colored_noise(
     return u @ basis.T
 
 
-def _space_kind(space: gym.Space) -> str:
-    if isinstance(space, gym.spaces.Discrete):
-        return "discrete"
-    if isinstance(space, gym.spaces.Box):
-        if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
-            raise ValueError(
-                f"action space {space!r} is unbounded: planners sample inside the Box, so give "
-                "it finite low and high (e.g. wrap the env in gymnasium.wrappers.ClipAction)"
-            )
-        return "box"
-    raise TypeError(
-        f"action space {space!r} is not supported by the planners: use a gymnasium.spaces.Box "
-        "or Discrete action space"
-    )
-
-
 def _check_int(value: Any, name: str, low: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
         hint = f" (write {int(value)}, not {value!r})" if _integral_float(value) else ""
@@ -116,7 +102,7 @@ def _check_float(value: Any, name: str, low: float, high: float = math.inf) -> f
     return float(value)
 
 
-#: The largest share of the machine's physical memory one :meth:`Planner.plan` call may take.
+#: The largest share of the machine's physical memory one planning call may take.
 MEMORY_FRACTION = 0.5
 
 #: float32 working copies per candidate step and dimension a sampling planner holds at its peak
@@ -143,11 +129,18 @@ def _gb(n_bytes: float) -> str:
 
 
 class Planner(abc.ABC):
-    """Base class: receding-horizon optimisation of model-space action sequences.
+    """Base class of the optimisers: receding-horizon optimisation of model-space sequences.
 
-    :meth:`plan` returns env actions for a batch of latents. The optimised sequence of each row is
-    kept (:attr:`solution`) and, with ``warm_start``, shifted by one step (the last step repeated)
-    to start the next call. :meth:`reset` forgets it at episode start.
+    :meth:`optimize` minimises a cost function of candidate action sequences and returns each
+    row's optimised sequence. The warm start lives here, where it is cheapest (no copy leaves
+    the optimiser): the sequence of each row is kept (:attr:`solution`) and, with
+    ``warm_start``, shifted by one step (the last step repeated) to start the next call, along
+    with any optimiser-specific memory (iCEM's kept elites). :meth:`reset` forgets it at episode
+    start.
+
+    Subclasses implement :meth:`_optimise`. An optimiser that needs derivatives of the model
+    (iLQR) sets :attr:`needs_dynamics` and is also given a
+    :class:`~ccmbrl.planning.model_env.LocalDynamics`; the samplers use the cost function alone.
 
     :param horizon: number of planned steps
     :param seed: seed of the planner's ``torch.Generator``; same seed and inputs → same actions.
@@ -156,7 +149,12 @@ class Planner(abc.ABC):
     :param warm_start: start each call from the previous solution shifted by one step
     """
 
-    def __init__(self, *, horizon: int = 10, seed: int | None = None, warm_start: bool = True):
+    #: Whether :meth:`optimize` needs ``dynamics`` (the model's derivatives), not only the cost.
+    needs_dynamics: bool = False
+
+    def __init__(
+        self, *, horizon: int = DEFAULT_HORIZON, seed: int | None = None, warm_start: bool = True
+    ):
         self.horizon = _check_int(horizon, "horizon")
         if seed is not None:
             seed = _check_int(seed, "seed", low=0)
@@ -170,13 +168,13 @@ class Planner(abc.ABC):
         args = ", ".join(f"{k}={v!r}" for k, v in vars(self).items() if not k.startswith("_"))
         return f"{type(self).__name__}({args})"
 
-    # -- the size guard, shared by every planner (their constructors and plan) -----------------
+    # -- the size guard, shared by every planner (their constructors and each planning call) ---
     def _candidates(self) -> int:
         """Candidate sequences rolled out together per batch row (samplers: ``num_samples``)."""
         return int(getattr(self, "num_samples", 1))
 
     def plan_bytes(self, rows: int, latent_dim: int, action_dim: int) -> tuple[int, str]:
-        """The memory one :meth:`plan` call takes at its peak, estimated, and how it is made up.
+        """The memory one planning call takes at its peak, estimated, and how it is made up.
 
         Samplers hold ``rows × num_samples × horizon`` candidate steps of float32 working
         copies (:data:`_COPIES_PER_LATENT` per latent and :data:`_COPIES_PER_ACTION` per action
@@ -200,10 +198,15 @@ class Planner(abc.ABC):
             formula += f" + coloured-noise basis horizon² × 32 bytes = {_gb(32 * H * (H + 2))}"
         return total, formula
 
-    def _check_size(self, rows: int = 1, latent_dim: int = 1, action_dim: int = 1) -> None:
+    def check_size(self, rows: int = 1, latent_dim: int = 1, action_dim: int = 1) -> None:
         """Refuse a plan that would take more than :data:`MEMORY_FRACTION` of the machine's
-        memory, before allocating any of it (the constructors check the smallest problem,
-        :meth:`plan` the real one)."""
+        memory, before allocating any of it (the constructors check the smallest problem, the
+        controller the real one before each call).
+
+        :param rows: batch rows planned together
+        :param latent_dim: ``n``
+        :param action_dim: model-side action size ``m``
+        """
         limit = physical_memory()
         if limit is None:
             return
@@ -281,83 +284,97 @@ class Planner(abc.ABC):
             return torch.cat([sol[:, 1:], sol[:, -1:]], dim=1)
         return self._default(rows, m, kind, device)
 
-    def plan(
-        self, model: LatentDynamics, z: Any, cost: CostFn, action_space: gym.Space
-    ) -> np.ndarray:
-        """Plan from latents ``z`` and return the first action of each row's best sequence.
+    # -- the optimiser --------------------------------------------------------------------------
+    def optimize(
+        self,
+        cost_fn: CostFn,
+        actions: ModelActionSpace,
+        rows: int = 1,
+        *,
+        device: torch.device | str | None = None,
+        dynamics: LocalDynamics | None = None,
+    ) -> torch.Tensor:
+        """Minimise ``cost_fn`` over ``rows`` sequences of ``horizon`` actions in ``actions``.
 
-        :param model: the dynamics (:class:`LatentDynamics`: ``transition``; ILQR also uses
-            ``linearize``), e.g. any world model
+        Starts from the warm start (the previous solution shifted by one step) or cold, and keeps
+        the result as :attr:`solution`.
+
+        :param cost_fn: ``cost_fn(a (rows, S, horizon, m)) -> (rows, S)`` costs, lower is
+            better, e.g. ``LatentModelEnv.at(z0)``
+        :param actions: the model-side action space searched (``ModelActionSpace.of(space)``)
+        :param rows: independent problems solved together (batch rows)
+        :param device: device of the candidates (the model's)
+        :param dynamics: the model's derivatives at the same start latents
+            (``LatentModelEnv.at(z0)``); required by optimisers with :attr:`needs_dynamics`
+            (iLQR), ignored by the others
+        :return: the optimised sequences ``(rows, horizon, m)`` (Discrete: probabilities)
+        """
+        rows = _check_int(rows, "rows")
+        device = torch.device("cpu") if device is None else torch.device(device)
+        with torch.no_grad():
+            init = self._initial(rows, actions.dim, actions.kind, device)
+            seq = self._optimise(cost_fn, init, actions, dynamics)
+        self._solution, self._kind = seq, actions.kind
+        return seq
+
+    @abc.abstractmethod
+    def _optimise(
+        self,
+        cost_fn: CostFn,
+        init: torch.Tensor,
+        actions: ModelActionSpace,
+        dynamics: LocalDynamics | None,
+    ) -> torch.Tensor:
+        """The optimised sequences ``(B, H, m)`` starting from ``init`` (each planner its own)."""
+
+    # -- the pre-issue-19 entry point -----------------------------------------------------------
+    def plan(self, model: LatentDynamics, z: Any, cost: Any, action_space: gym.Space) -> np.ndarray:
+        """One MPC step in one call: the first env action of each row's optimised sequence.
+
+        A thin wrapper of :class:`~ccmbrl.planning.MPCController` (``MPCController(model, self,
+        action_space, objective=cost).plan(z)``); a controller kept across steps is the same
+        thing without rebuilding the model-env each call.
+
+        :param model: the dynamics (:class:`LatentDynamics`), e.g. any world model
         :param z: latents ``(B, n)`` (numpy or torch)
-        :param cost: callable ``cost(z_seq (B, S, H, n), a_seq (B, S, H, m)) -> (B, S)``, e.g.
+        :param cost: ``cost(z_seq (B, S, H, n), a_seq (B, S, H, m)) -> (B, S)``, e.g.
             :class:`QuadraticCost`
         :param action_space: the env's action space (Box or Discrete)
         :return: env actions ``(B, *action_space.shape)`` (Discrete: int64 ``(B,)``)
         """
-        kind = _space_kind(action_space)
-        m = space_action_dim(action_space)
-        if model.action_dim != m:
-            raise ValueError(
-                f"action space {action_space!r} has model-side size {m} but the model was built "
-                f"with action_dim={model.action_dim}: plan with the env the model was built for"
-            )
-        device = _device(model)
-        z = torch.as_tensor(z).to(device=device, dtype=torch.float32)
-        if z.dim() != 2 or z.shape[1] != model.latent_dim:
-            raise ValueError(
-                f"latents of shape {tuple(z.shape)} must be (B, {model.latent_dim}): add a batch "
-                "dimension, e.g. z[None]"
-            )
-        if not torch.isfinite(z).all():
-            raise ValueError("latents contain NaN or inf: check the observation and the encoder")
-        self._check_size(z.shape[0], model.latent_dim, m)
-        with torch.no_grad():
-            init = self._initial(z.shape[0], m, kind, device)
-            seq = self._optimise(model, z, cost, init, kind)
-        self._solution, self._kind = seq, kind
-        return from_model_action(action_space, seq[:, 0])
+        from ccmbrl.planning.mpc import MPCController
 
-    @abc.abstractmethod
-    def _optimise(
-        self, model: LatentDynamics, z: torch.Tensor, cost: CostFn, init: torch.Tensor, kind: str
-    ) -> torch.Tensor:
-        """The optimised sequence ``(B, H, m)`` starting from ``init`` (each planner its own)."""
+        return MPCController(model, self, action_space, objective=cost).plan(z)
 
-    # shared by the samplers
     @staticmethod
     def _evaluate(model: LatentDynamics, z: torch.Tensor, a: torch.Tensor, cost: CostFn):
-        """Costs ``(B, S)`` of candidate sequences ``a`` ``(B, S, H, m)`` rolled out from ``z``."""
-        B, S, H, m = a.shape
-        zt = z.unsqueeze(1).expand(B, S, z.shape[1]).reshape(B * S, -1)
-        steps = a.permute(2, 0, 1, 3).reshape(H, B * S, m)  # time-major, contiguous per step
-        out = []
-        for k in range(H):
-            zt = model.transition(zt, steps[k])
-            out.append(zt)
-        z_seq = torch.stack(out, 0).view(H, B, S, -1).permute(1, 2, 0, 3)
-        c = cost(z_seq, a, start=z) if getattr(cost, "needs_start", False) else cost(z_seq, a)
-        if tuple(c.shape) != (B, S):
-            raise ValueError(
-                f"cost returned shape {tuple(c.shape)}, expected (B, S) = {(B, S)}: sum over "
-                "the horizon and the latent dimensions"
-            )
-        return c
+        """Costs ``(B, S)`` of model-space sequences ``a`` ``(B, S, H, m)`` rolled out from ``z``
+        (:meth:`LatentModelEnv.evaluate`, for callers that hold no model-env)."""
+        space = gym.spaces.Box(-1.0, 1.0, (int(model.action_dim),), np.float32)
+        return LatentModelEnv(model, space, cost).evaluate(z, a)
 
+    # shared by the samplers
     @classmethod
     def _around(
-        cls, center, spread, kind: str, samples: int, g: torch.Generator, noise_beta: float = 0.0
+        cls,
+        center: torch.Tensor,
+        spread: torch.Tensor,
+        actions: ModelActionSpace,
+        samples: int,
+        g: torch.Generator,
+        noise_beta: float = 0.0,
     ) -> torch.Tensor:
         """``samples`` candidates ``(B, S, H, m)``; candidate 0 is ``center`` (its mode) itself.
 
-        Box: ``center + spread · ε`` clipped to [-1, 1] (``spread``: per-step std), ``ε`` unit
+        Box: ``center + spread · ε`` clipped to the box (``spread``: per-step std), ``ε`` unit
         Gaussian noise, white or coloured along time (:func:`colored_noise`, exponent
         ``noise_beta``). Discrete: one-hot draws from the per-step probabilities ``spread``.
         """
-        if kind == "box":
+        if not actions.discrete:
             B, H, m = center.shape
             eps = colored_noise(noise_beta, (B, samples, m), H, g, center.device)
             eps = eps.transpose(-1, -2)  # (B, S, H, m)
-            a = (center.unsqueeze(1) + spread.unsqueeze(1) * eps).clamp_(-1.0, 1.0)
+            a = (center.unsqueeze(1) + spread.unsqueeze(1) * eps).clamp_(actions.low, actions.high)
             a[:, 0] = center
             return a
         idx = cls._categorical(spread, samples, g)

@@ -1,21 +1,19 @@
-"""Iterative LQR on a model's local linearisation."""
+"""Iterative LQR on a model's local linearisation.
+
+iLQR needs more than a cost of action sequences: the model's linearisation along its nominal
+trajectory and the objective's per-step derivatives. It gets them through one narrow,
+explicit seam, :class:`~ccmbrl.planning.model_env.LocalDynamics` (``optimize(...,
+dynamics=model_env.at(z0))``), instead of the model itself; it sets
+:attr:`~ccmbrl.planning.Planner.needs_dynamics` so the controller knows to pass it.
+"""
 
 from __future__ import annotations
 
-from typing import Any
-
-import gymnasium as gym
-import numpy as np
 import torch
 
-from ccmbrl.planning.base import (
-    CostFn,
-    LatentDynamics,
-    Planner,
-    _check_float,
-    _check_int,
-    register_planner,
-)
+from ccmbrl.planning.base import CostFn, Planner, _check_float, _check_int, register_planner
+from ccmbrl.planning.model_env import LocalDynamics, ModelActionSpace
+from ccmbrl.planning.objectives import quadratize
 
 __all__ = ["ILQR"]
 
@@ -24,13 +22,14 @@ __all__ = ["ILQR"]
 class ILQR(Planner):
     """Iterative LQR on the model's local linearisation (how E2C and PCC control).
 
-    Each iteration linearises the dynamics along the nominal trajectory (``model.linearize``),
+    Each iteration linearises the dynamics along the nominal trajectory (``dynamics.linearize``),
     quadratises the cost (exactly for :class:`QuadraticCost`, by autograd otherwise — then the
     cost must treat batch rows independently), runs the Riccati backward pass with
     Levenberg-Marquardt regularisation, and a batched line search over step sizes in which actions
     are clipped to [-1, 1]. A step is accepted only when it lowers the cost. Discrete action
     spaces are refused (there is no gradient through a choice). Deterministic: ``seed`` is accepted
-    for a uniform interface.
+    for a uniform interface. It costs its own rollouts with ``dynamics.cost`` rather than the
+    cost function (which would roll the same actions out a second time).
 
     :param iterations: linearise-and-improve rounds per call
     :param horizon: planned steps
@@ -57,7 +56,10 @@ class ILQR(Planner):
         if not steps or any(not (0.0 < s <= 1.0) for s in steps):
             raise ValueError(f"step_sizes={step_sizes!r} must be numbers in (0, 1]")
         self.step_sizes = steps
-        self._check_size()
+        self.check_size()
+
+    #: iLQR optimises on the model's linearisation: it is given a LocalDynamics.
+    needs_dynamics = True
 
     def plan_bytes(self, rows: int, latent_dim: int, action_dim: int) -> tuple[int, str]:
         """iLQR's working set: per step the linearisation ``(A, B)``, the Riccati terms and the
@@ -76,36 +78,10 @@ class ILQR(Planner):
         )
         return 4 * rows * H * per_step, formula
 
-    def plan(
-        self, model: LatentDynamics, z: Any, cost: CostFn, action_space: gym.Space
-    ) -> np.ndarray:
-        """See :meth:`Planner.plan`; raises ``TypeError`` on a Discrete action space."""
-        if isinstance(action_space, gym.spaces.Discrete):
-            raise TypeError(
-                f"ILQR cannot plan over the Discrete action space {action_space!r}: it needs "
-                "continuous actions. Use make_planner('cem'), 'mppi' or 'random' instead"
-            )
-        if getattr(cost, "needs_start", False):
-            raise TypeError(
-                f"ILQR quadratises the cost per step and cannot use {cost!r}, which needs the "
-                "start latent: plan it with make_planner('mppi') or 'icem'"
-            )
-        return super().plan(model, z, cost, action_space)
-
     @staticmethod
     def _quadratize(cost, zs, us):
-        if hasattr(cost, "quadratize"):
-            return cost.quadratize(zs, us)
-
-        def single(zr, ur):
-            return cost(zr[None, None], ur[None, None])[0, 0]
-
-        lz, lu = torch.func.vmap(torch.func.grad(single, argnums=(0, 1)))(zs, us)
-        (hzz, _), (_, huu) = torch.func.vmap(torch.func.hessian(single, argnums=(0, 1)))(zs, us)
-        # Per-step diagonal blocks (B, H, n, n) / (B, H, m, m) of the trajectory Hessian.
-        lzz = torch.diagonal(hzz, dim1=1, dim2=3).permute(0, 3, 1, 2)
-        luu = torch.diagonal(huu, dim1=1, dim2=3).permute(0, 3, 1, 2)
-        return lz, lzz, lu, luu
+        """Per-step derivatives of ``cost`` (:func:`ccmbrl.planning.objectives.quadratize`)."""
+        return quadratize(cost, zs, us)
 
     @staticmethod
     def _backward(A, Bm, lz, lzz, lu, luu, mu):
@@ -142,38 +118,58 @@ class ILQR(Planner):
             gains[k], ffs[k] = K, kff[..., 0]
         return gains, ffs
 
-    def _optimise(self, model, z, cost, init, kind):
+    def _optimise(
+        self,
+        cost_fn: CostFn,
+        init: torch.Tensor,
+        actions: ModelActionSpace,
+        dynamics: LocalDynamics | None = None,
+    ) -> torch.Tensor:
+        if actions.discrete:
+            raise TypeError(
+                f"ILQR cannot plan over the Discrete action space ({actions.dim} choices): it "
+                "needs continuous actions. Use make_planner('cem'), 'mppi' or 'random' instead"
+            )
+        if dynamics is None:
+            raise TypeError(
+                "ILQR optimises on the model's linearisation: pass dynamics=model_env.at(z0) "
+                "(MPCController does), not only a cost function"
+            )
+        if getattr(dynamics.objective, "needs_start", False):
+            raise TypeError(
+                f"ILQR quadratises the cost per step and cannot use {dynamics.objective!r}, "
+                "which needs the start latent: plan it with make_planner('mppi') or 'icem'"
+            )
+        z, low, high = dynamics.start, actions.low, actions.high
         B, H, m = init.shape
-        u = init.clamp(-1.0, 1.0)
-        zt, zs = z, []
-        for k in range(H):
-            zt = model.transition(zt, u[:, k])
-            zs.append(zt)
-        zs = torch.stack(zs, 1)  # z_1 … z_H
-        J = cost(zs[:, None], u[:, None])[:, 0]
+        u = init.clamp(low, high)
+        zs = dynamics.rollout(u[:, None])  # z_1 … z_H, (B, 1, H, n)
+        J = dynamics.cost(zs, u[:, None])[:, 0]
+        zs = zs[:, 0]
         mu = torch.full((B,), self.reg, device=z.device)
         alphas = torch.tensor(self.step_sizes, device=z.device)
         for _ in range(self.iterations):
             x = torch.cat([z[:, None], zs[:, :-1]], 1)  # z_0 … z_{H-1}, where each action acts
-            A, Bm = model.linearize(x, u)
+            A, Bm = dynamics.linearize(x, u)
             A, Bm = A.detach(), Bm.detach()
-            lz, lzz, lu, luu = self._quadratize(cost, zs, u)
+            lz, lzz, lu, luu = dynamics.quadratize(zs, u)
             lzz = lzz.expand(B, H, *lzz.shape[-2:])
             luu = luu.expand(B, H, m, m)
             gains, ffs = self._backward(A, Bm, lz, lzz, lu, luu, mu)
-            # Batched line search: every step size is one candidate row.
+            # Batched line search: every step size is one candidate row. A closed-loop rollout
+            # (each action depends on where the previous one led), so it steps the model itself.
             L = alphas.shape[0]
             zt = z[:, None].expand(B, L, -1)
             new_u, new_z = [], []
             for k in range(H):
                 dx = zt - x[:, k, None]
                 du = alphas[None, :, None] * ffs[k][:, None] + dx @ gains[k].transpose(1, 2)
-                uk = (u[:, k, None] + du).clamp(-1.0, 1.0)
-                zt = model.transition(zt.reshape(B * L, -1), uk.reshape(B * L, m)).view(B, L, -1)
+                uk = (u[:, k, None] + du).clamp(low, high)
+                zt = dynamics.step(zt.reshape(B * L, -1), uk.reshape(B * L, m)).view(B, L, -1)
                 new_u.append(uk)
                 new_z.append(zt)
             cand_u, cand_z = torch.stack(new_u, 2), torch.stack(new_z, 2)
-            Jc = cost(cand_z, cand_u)
+            Jc = dynamics.cost(cand_z, cand_u)
             Jbest, best = Jc.min(1)
             ok = Jbest < J
             rows = torch.arange(B, device=z.device)

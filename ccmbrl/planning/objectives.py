@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["Objective", "QuadraticCost", "RewardObjective", "check_cost_weight"]
+__all__ = ["Objective", "QuadraticCost", "RewardObjective", "check_cost_weight", "quadratize"]
 
 
 @runtime_checkable
@@ -219,3 +219,32 @@ class RewardObjective:
         if self.discount < 1.0:
             r = r * self.discount ** torch.arange(H, device=r.device, dtype=r.dtype)
         return -r.sum(-1)
+
+
+def quadratize(
+    objective: Any, z_seq: torch.Tensor, a_seq: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-step derivatives ``(l_z, l_zz, l_a, l_aa)`` of an objective along one trajectory.
+
+    Exact for objectives with a ``quadratize`` method (:class:`QuadraticCost`); otherwise by
+    autograd (``torch.func``), keeping only the per-step diagonal blocks of the trajectory
+    Hessian, so the objective must treat batch rows independently.
+
+    :param objective: ``objective(z_seq (B, S, H, n), a_seq (B, S, H, m)) -> (B, S)``
+    :param z_seq: latents ``z_1 … z_H`` ``(B, H, n)``
+    :param a_seq: model actions ``(B, H, m)``
+    :return: gradients ``(B, H, n)``, ``(B, H, m)`` and Hessians broadcastable to
+        ``(B, H, n, n)``, ``(B, H, m, m)``
+    """
+    if hasattr(objective, "quadratize"):
+        return objective.quadratize(z_seq, a_seq)
+
+    def single(zr, ur):
+        return objective(zr[None, None], ur[None, None])[0, 0]
+
+    lz, lu = torch.func.vmap(torch.func.grad(single, argnums=(0, 1)))(z_seq, a_seq)
+    (hzz, _), (_, huu) = torch.func.vmap(torch.func.hessian(single, argnums=(0, 1)))(z_seq, a_seq)
+    # Per-step diagonal blocks (B, H, n, n) / (B, H, m, m) of the trajectory Hessian.
+    lzz = torch.diagonal(hzz, dim1=1, dim2=3).permute(0, 3, 1, 2)
+    luu = torch.diagonal(huu, dim1=1, dim2=3).permute(0, 3, 1, 2)
+    return lz, lzz, lu, luu

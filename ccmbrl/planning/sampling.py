@@ -1,4 +1,9 @@
-"""Sampling planners: random shooting, CEM / iCEM and MPPI, batched over candidates."""
+"""Sampling planners: random shooting, CEM / iCEM and MPPI, batched over candidates.
+
+Each is an optimiser against a cost function of candidate sequences (``cost_fn(a) -> (B, S)``,
+see :meth:`~ccmbrl.planning.Planner.optimize`): it draws candidates inside the model-side action
+space, scores them with the cost function and refits; it never sees the model.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +13,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from ccmbrl.planning.base import Planner, _check_float, _check_int, register_planner
+from ccmbrl.planning.base import CostFn, Planner, _check_float, _check_int, register_planner
+from ccmbrl.planning.model_env import LocalDynamics, ModelActionSpace
 
 __all__ = ["CEM", "ICEM", "MPPI", "RandomShooting"]
 
@@ -36,23 +42,31 @@ class RandomShooting(Planner):
     ) -> None:
         super().__init__(horizon=horizon, seed=seed, warm_start=warm_start)
         self.num_samples = _check_int(num_samples, "num_samples")
-        self._check_size()
+        self.check_size()
 
-    def _optimise(self, model, z, cost, init, kind):
+    def _optimise(
+        self,
+        cost_fn: CostFn,
+        init: torch.Tensor,
+        actions: ModelActionSpace,
+        dynamics: LocalDynamics | None = None,
+    ) -> torch.Tensor:
         B, H, m = init.shape
-        g = self._gen(z.device)
+        device = init.device
+        g = self._gen(device)
         S = self.num_samples
-        if kind == "box":
-            a = torch.rand(B, S, H, m, generator=g, device=z.device) * 2.0 - 1.0
+        if not actions.discrete:
+            width = actions.high - actions.low
+            a = torch.rand(B, S, H, m, generator=g, device=device) * width + actions.low
         else:
-            uniform = torch.full((B, H, m), 1.0 / m, device=z.device)
+            uniform = torch.full((B, H, m), 1.0 / m, device=device)
             a = nn.functional.one_hot(self._categorical(uniform, S, g), m).to(torch.float32)
         # The shifted previous best (a cold start is a valid Box candidate, not a Discrete one).
-        if self.warm_start and (kind == "box" or bool(((init == 0) | (init == 1)).all())):
+        if self.warm_start and (not actions.discrete or bool(((init == 0) | (init == 1)).all())):
             a[:, 0] = init
-        c = self._evaluate(model, z, a, cost)
+        c = cost_fn(a)
         best = c.argmin(1)
-        return a[torch.arange(B, device=z.device), best]
+        return a[torch.arange(B, device=device), best]
 
 
 @register_planner("cem")
@@ -124,7 +138,7 @@ class CEM(Planner):
         self.population_decay = _check_float(population_decay, "population_decay", 1.0)
         self.return_best = bool(return_best)
         self._elites: torch.Tensor | None = None
-        self._check_size()
+        self.check_size()
 
     def _forget(self) -> None:
         self._elites = None
@@ -138,22 +152,29 @@ class CEM(Planner):
             return None
         return torch.cat([prev[:, :, 1:], prev[:, :, -1:]], 2)
 
-    def _optimise(self, model, z, cost, init, kind):
+    def _optimise(
+        self,
+        cost_fn: CostFn,
+        init: torch.Tensor,
+        actions: ModelActionSpace,
+        dynamics: LocalDynamics | None = None,
+    ) -> torch.Tensor:
         B, H, m = init.shape
-        g = self._gen(z.device)
+        device, box = init.device, not actions.discrete
+        g = self._gen(device)
         E, mom = self.num_elites, self.momentum
         n_keep = int(round(self.keep_elites * E))
-        mean = init if kind == "box" else (1.0 - self.uniform_mix) * init + self.uniform_mix / m
+        mean = init if box else (1.0 - self.uniform_mix) * init + self.uniform_mix / m
         std = torch.full_like(mean, self.init_std)
-        kept = self._carried(B, H, m, z.device) if n_keep else None
-        rows = torch.arange(B, device=z.device)
-        best_a, best_c = mean.clone(), torch.full((B,), math.inf, device=z.device)
+        kept = self._carried(B, H, m, device) if n_keep else None
+        rows = torch.arange(B, device=device)
+        best_a, best_c = mean.clone(), torch.full((B,), math.inf, device=device)
         for i in range(self.iterations):
             S = max(int(self.num_samples * self.population_decay**-i), 2 * E)
-            a = self._around(mean, std if kind == "box" else mean, kind, S, g, self.noise_beta)
+            a = self._around(mean, std if box else mean, actions, S, g, self.noise_beta)
             if kept is not None:
                 a = torch.cat([a, kept], 1)
-            c = self._evaluate(model, z, a, cost)
+            c = cost_fn(a)
             cmin, imin = c.min(1)
             better = cmin < best_c
             best_c = torch.where(better, cmin, best_c)
@@ -161,7 +182,7 @@ class CEM(Planner):
             top = c.topk(E, dim=1, largest=False).indices
             elites = a.gather(1, top[:, :, None, None].expand(B, E, H, m))
             mean = mom * mean + (1.0 - mom) * elites.mean(1)
-            if kind == "box":
+            if box:
                 new_std = elites.std(1, unbiased=False)
                 std = (mom * std + (1.0 - mom) * new_std).clamp_(min=self.min_std)
             kept = elites[:, :n_keep] if n_keep else None  # topk is sorted: the best ones
@@ -235,25 +256,31 @@ class MPPI(Planner):
         self.noise_std = _check_float(noise_std, "noise_std", 0.0)
         self.iterations = _check_int(iterations, "iterations")
         self.noise_beta = _check_float(noise_beta, "noise_beta", 0.0, 10.0)
-        self._check_size()
+        self.check_size()
 
-    def _optimise(self, model, z, cost, init, kind):
+    def _optimise(
+        self,
+        cost_fn: CostFn,
+        init: torch.Tensor,
+        actions: ModelActionSpace,
+        dynamics: LocalDynamics | None = None,
+    ) -> torch.Tensor:
         B, H, m = init.shape
-        g = self._gen(z.device)
+        g = self._gen(init.device)
         S = self.num_samples
-        if kind == "discrete" and self.noise_std > 1.0:
+        if actions.discrete and self.noise_std > 1.0:
             raise ValueError(
                 f"noise_std={self.noise_std} must be in [0, 1] for a Discrete action space (it is "
                 "the weight of uniform exploration)"
             )
         nominal = init
         for _ in range(self.iterations):
-            if kind == "box":
+            if not actions.discrete:
                 spread = torch.full_like(nominal, self.noise_std)
             else:
                 spread = (1.0 - self.noise_std) * nominal + self.noise_std / m
-            a = self._around(nominal, spread, kind, S, g, self.noise_beta)
-            c = self._evaluate(model, z, a, cost)
+            a = self._around(nominal, spread, actions, S, g, self.noise_beta)
+            c = cost_fn(a)
             w = torch.softmax(-(c - c.min(1, keepdim=True).values) / self.temperature, dim=1)
             nominal = torch.einsum("bs,bshm->bhm", w, a)
         return nominal
