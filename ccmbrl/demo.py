@@ -29,7 +29,7 @@ from ccmbrl.evaluation.probes import ProbeCallback
 from ccmbrl.losses import ControllabilityLoss
 from ccmbrl.models import MLP, FrameAE
 from ccmbrl.oracle import swingup_limit
-from ccmbrl.planning import RewardObjective, StateOracle, make_planner
+from ccmbrl.planning import RewardObjective, StateOracle, make_planner, resolve_horizon
 from ccmbrl.recipes import train_model
 from ccmbrl.tasks import get_task
 
@@ -134,7 +134,7 @@ def run_demo(
     task = get_task(env)
     protocol = ev.get_protocol("pendulum-swingup")
     say(f"ccmbrl demo: {cfg.env_id} at dt = {cfg.dt}; {cfg.n_train} uniform transitions; "
-        f"{cfg.planner} planner, horizon {task.default_horizon(cfg.dt)}; "
+        f"{cfg.planner} planner, horizon {resolve_horizon(task, dt=cfg.dt)}; "
         f"{cfg.n_starts} PCC swing-up starts × {cfg.steps} steps; results in {out}/")  # fmt: skip
     ds = collect(env, cfg.n_train, seed=cfg.seed, progress_bar=progress_bar)
     held_out = collect(env, min(2000, cfg.n_train), seed=cfg.seed + 1)
@@ -174,7 +174,7 @@ def run_demo(
     results = []
     rollouts: dict[str, Any] = {}
     for name, model, latent_fn, train_s in rows:
-        planner = make_planner(cfg.planner, horizon=task.default_horizon(cfg.dt), seed=cfg.seed)
+        planner = make_planner(cfg.planner, horizon=resolve_horizon(task, dt=cfg.dt), seed=cfg.seed)
         t = time.perf_counter()
         kw = dict(n_starts=cfg.n_starts, steps=cfg.steps, seed=cfg.seed, progress_bar=progress_bar)
         if model is oracle:  # built where every entry point builds it
@@ -194,7 +194,7 @@ def run_demo(
 
     # The filmstrip: the pixel model (β = 0) from the first start, re-encoding real frames.
     start = protocol.start_states(cfg.seed, 1)[0]
-    planner = make_planner(cfg.planner, horizon=task.default_horizon(cfg.dt), seed=cfg.seed)
+    planner = make_planner(cfg.planner, horizon=resolve_horizon(task, dt=cfg.dt), seed=cfg.seed)
     ro = ev.run_mpc(pixel, env, planner, RewardObjective(pixel), start, cfg.steps)
     figures = _filmstrip(env, ro.states, out)
     env.close()

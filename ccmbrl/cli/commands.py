@@ -236,6 +236,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     """``ccmbrl evaluate``: MPC cost, return, time-in-goal (and controllability) of a model, scored
     as the sweep scores it (:func:`ccmbrl.sweep.control_scores`)."""
     from ccmbrl import evaluation as ev
+    from ccmbrl.planning import resolve_horizon
     from ccmbrl.sweep import control_scores
 
     env_id = check_env_id(args.env)
@@ -252,6 +253,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
         report.update(ev.model_controllability(model, TransitionDataset.load(args.data)))
     horizon = cfg.planner_kwargs.get("horizon", ev.get_protocol(cfg.eval_protocol).horizon)
+    horizon = resolve_horizon(env, horizon)  # the protocol's horizon is the explicit override
     report = {"protocol": cfg.eval_protocol, "planner": cfg.planner, "horizon": horizon, **report}
     print(json.dumps(report, indent=1))
     return 0

@@ -22,6 +22,7 @@ from ccmbrl.envs import base_env_id, reset_to_state
 from ccmbrl.evaluation.controllers import RandomController, ZeroController
 from ccmbrl.evaluation.protocols import state_features
 from ccmbrl.models.base import WorldModel, to_model_action
+from ccmbrl.planning.model_env import LatentModelEnv
 
 __all__ = [
     "LinearProbe",
@@ -178,11 +179,9 @@ def open_loop_latents(model: WorldModel, obs0: np.ndarray, actions: np.ndarray, 
     """
     with torch.no_grad():
         z = model.encode(torch.as_tensor(obs0).unsqueeze(0)).mean
-        a = to_model_action(space, actions, device=z.device)
-        zs = [z]
-        for t in range(len(actions)):
-            zs.append(model.transition(zs[-1], a[t : t + 1]))
-        return torch.cat(zs)
+        env = LatentModelEnv(model, space)
+        zs = env.rollout(z, env.to_model(actions)[None, None])[0, 0]  # the one latent rollout
+        return torch.cat([z, zs])
 
 
 def prediction_error(

@@ -161,7 +161,7 @@ def kstep_errors(
     """
     from ccmbrl.envs import base_env_id, get_state_sampler, reset_to_state
     from ccmbrl.evaluation.diagnostics import rollout_actions
-    from ccmbrl.models.base import to_model_action
+    from ccmbrl.planning.model_env import LatentModelEnv
 
     if isinstance(k_max, bool) or not isinstance(k_max, int) or k_max < 1:
         raise ValueError(f"k_max={k_max!r} must be a positive integer")
@@ -186,15 +186,14 @@ def kstep_errors(
             continue
         with torch.no_grad():
             enc = model.encode(torch.as_tensor(np.stack(frames))).mean  # (k + 1, n)
-            a = to_model_action(env.action_space, acts, device=enc.device)
-            z, zs, rs = enc[:1], [], []
-            for k in range(k_max):
-                z_next = model.transition(z, a[k : k + 1])
-                if getattr(model, "has_reward", False):
-                    rs.append(float(model.reward(z, a[k : k + 1], z_next)[0]))
-                zs.append(z_next[0])
-                z = z_next
-        pred.append(torch.stack(zs))
+            latent_env = LatentModelEnv(model, env.action_space)
+            a = latent_env.to_model(acts[:k_max])
+            zs = latent_env.rollout(enc[:1], a[None, None])[0, 0]  # (k, n): the one rollout
+            rs = []
+            if getattr(model, "has_reward", False):
+                before = torch.cat([enc[:1], zs[:-1]])
+                rs = model.reward(before, a, zs).tolist()
+        pred.append(zs)
         true.append(enc[1:])
         if rs:
             r_err.append(np.abs(np.asarray(rs) - np.asarray(rewards)))
