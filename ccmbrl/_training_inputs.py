@@ -128,14 +128,9 @@ def model_loss(
 
 def _base_id(env_id: str | None) -> str | None:
     """The base env under a registered pixel env id (``ccmbrl/PixelPendulum-v1`` → Pendulum)."""
-    if env_id is None:
-        return None
-    import gymnasium as gym
+    from ccmbrl.envs import base_env_id
 
-    try:
-        return gym.spec(env_id).kwargs.get("base_env_id") or env_id
-    except gym.error.Error:
-        return env_id
+    return None if env_id is None else base_env_id(env_id)
 
 
 def data_spec(dataset: Any) -> dict[str, Any] | None:

@@ -265,12 +265,19 @@ def reset_to_state(
     return obs, pixel._with_state(info)
 
 
-def base_env_id(env: gym.Env) -> str:
-    """The Gymnasium id of the base env under a pixel env (e.g. ``"Pendulum-v1"``).
+def base_env_id(env: gym.Env | str) -> str:
+    """The Gymnasium id of the base env under a pixel env (e.g. ``"Pendulum-v1"``): the one
+    base-id lookup that every module asks.
 
-    :param env: a pixel env or a plain Gymnasium env
+    :param env: a pixel env or a plain Gymnasium env, or an env id (a registered pixel id gives
+        its base id; any other id is returned as it is)
     :return: the base env id
     """
+    if isinstance(env, str):
+        try:
+            return gym.spec(env).kwargs.get("base_env_id") or env
+        except gym.error.Error:  # not registered (e.g. a dataset's id from another session)
+            return env
     try:
         found = find_pixel_wrapper(env).base_env_id
     except TypeError:
