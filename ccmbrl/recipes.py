@@ -1,25 +1,27 @@
 """The training recipe of each world model: one function that the CLI, the agent's first fit,
 the benchmarks and the demo all call, so a model is trained the same way everywhere.
 
-Each model class may declare ``train_defaults`` (epochs, batch size, learning rate, and for
-decoupled models the epochs of the latent-dynamics refit); :func:`train_model` runs
-:func:`ccmbrl.training.fit` with them (the caller's arguments win), then, for a model with
-``fit_dynamics`` (:class:`~ccmbrl.models.FrameAE`), the decoupled refit of its dynamics on the
-frozen encoder's latents, with the loss plugins applied there.
+A model declares its recipe as ordered :class:`~ccmbrl.models.base.Stage` s
+(:meth:`WorldModel.recipe_stages <ccmbrl.models.WorldModel.recipe_stages>`, from its
+``train_defaults``): one ``"model"`` stage for most models, ``"model"`` then ``"dynamics"`` for
+a decoupled model (:class:`~ccmbrl.models.FrameAE`: the autoencoder, then the latent dynamics on
+its frozen codes, with the loss plugins applied there). :func:`train_model` runs them in order.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
 from ccmbrl import training
-from ccmbrl.models.base import WorldModel
+from ccmbrl.models.base import TRAIN_DEFAULTS, Stage, WorldModel
 
-__all__ = ["recipe", "train_model"]
+__all__ = ["Stage", "recipe", "run_stage", "train_model"]
 
-#: Used for models that declare no ``train_defaults``.
-GENERIC = {"epochs": 20, "batch_size": 256, "lr": 3e-4}
+#: Used for models that declare no ``train_defaults`` (the same dict as
+#: :data:`ccmbrl.models.base.TRAIN_DEFAULTS`).
+GENERIC = TRAIN_DEFAULTS
 
 
 def recipe(model: WorldModel | type[WorldModel]) -> dict[str, Any]:
@@ -29,6 +31,74 @@ def recipe(model: WorldModel | type[WorldModel]) -> dict[str, Any]:
     :return: ``{"epochs", "batch_size", "lr", ...}``
     """
     return {**GENERIC, **dict(getattr(model, "train_defaults", {}) or {})}
+
+
+def _stages(model: WorldModel, refit: bool) -> list[Stage]:
+    """``model.recipe_stages(refit=...)``, checked: a non-empty list of stages."""
+    stages = model.recipe_stages(refit=refit)
+    if not isinstance(stages, Sequence) or not stages:
+        raise TypeError(
+            f"{type(model).__name__}.recipe_stages() returned {stages!r}: return a non-empty "
+            "list of ccmbrl.recipes.Stage, e.g. [Stage('model', epochs=20, batch_size=256, "
+            "lr=3e-4)]"
+        )
+    for s in stages:
+        if not isinstance(s, Stage):
+            raise TypeError(
+                f"{type(model).__name__}.recipe_stages() holds {s!r}, not a Stage: build each "
+                "with ccmbrl.recipes.Stage(name, epochs, batch_size, lr, ...)"
+            )
+    names = [s.name for s in stages]
+    if len(set(names)) != len(names):
+        raise ValueError(
+            f"{type(model).__name__}.recipe_stages() has repeated stage names {names}: give each "
+            "stage its own name (it prefixes the stage's history keys)"
+        )
+    return list(stages)
+
+
+def run_stage(
+    model: WorldModel,
+    stage: Stage,
+    dataset: Any,
+    *,
+    plugins: Sequence[Any] = (),
+    seed: int | None = None,
+    progress_bar: bool = False,
+    **fit_kwargs: Any,
+) -> list[dict[str, float]]:
+    """Run one stage of a recipe: :func:`ccmbrl.training.fit` on the model, or the model's
+    ``stage.method``, with the stage's epochs, batch size and learning rate.
+
+    :param model: the world model
+    :param stage: the stage
+    :param dataset: a ``TransitionDataset``
+    :param plugins: the caller's loss plugins (passed only where ``stage.plugins``)
+    :param seed: seed of the stage's fit
+    :param progress_bar: show a progress bar
+    :param fit_kwargs: further ``fit`` arguments (passed only where ``stage.fit_kwargs``)
+    :return: the stage's history (keys as the fit returns them, unprefixed)
+    """
+    kwargs: dict[str, Any] = {
+        "epochs": stage.epochs,
+        "batch_size": stage.batch_size,
+        "lr": stage.lr,
+        "plugins": plugins if stage.plugins else (),
+        "seed": seed,
+        "progress_bar": progress_bar,
+        **(fit_kwargs if stage.fit_kwargs else {}),
+    }
+    if stage.method is None:
+        return training.fit(model, dataset, **kwargs)
+    run = getattr(model, stage.method, None)
+    if not callable(run):
+        raise TypeError(
+            f"{type(model).__name__} declares the recipe stage {stage.name!r} run by "
+            f"{stage.method!r}, but has no such method: implement {stage.method}(dataset, "
+            "epochs=, batch_size=, lr=, plugins=, seed=, progress_bar=), or override "
+            "recipe_stages()"
+        )
+    return run(dataset, **kwargs)
 
 
 def train_model(
@@ -45,50 +115,42 @@ def train_model(
     progress_bar: bool = False,
     **fit_kwargs: Any,
 ) -> list[dict[str, float]]:
-    """Train ``model`` on ``dataset`` with its recipe (:func:`recipe`); ``None`` keeps a default.
+    """Train ``model`` on ``dataset`` with its recipe: every stage of
+    ``model.recipe_stages(refit=refit)`` in order (:func:`run_stage`); ``None`` keeps a default.
 
     :param model: the world model
     :param dataset: a ``TransitionDataset``
-    :param plugins: loss plugins (for a decoupled model: applied in the dynamics refit, where
-        the latent dynamics are learned)
-    :param epochs: epochs of the main fit
+    :param plugins: loss plugins, applied in the stages that take them (for a decoupled model:
+        the dynamics stage, where the latent dynamics are learned)
+    :param epochs: epochs of the first stage (the main fit)
     :param batch_size: its batch size
     :param lr: its learning rate
-    :param dynamics_epochs: epochs of the decoupled dynamics refit (decoupled models only)
+    :param dynamics_epochs: epochs of the stage named ``"dynamics"`` (decoupled models only)
     :param refit: the model is already trained and this continues it on a grown dataset (the
         agent's refits): the recipe's ``refit_epochs`` / ``refit_dynamics_epochs`` apply where
         it has them (a warm-started autoencoder needs a few passes, not its first fit's 15)
-    :param seed: seed of every fit
+    :param seed: seed of every stage
     :param progress_bar: show progress bars
-    :param fit_kwargs: further :func:`ccmbrl.training.fit` arguments (``tensorboard_log``, …)
-    :return: the main fit's history, followed by the refit's (prefixed ``dynamics/``)
+    :param fit_kwargs: further :func:`ccmbrl.training.fit` arguments (``tensorboard_log``, …),
+        for the stages that take them (``Stage.fit_kwargs``)
+    :return: the first stage's history, followed by each later stage's (keys prefixed
+        ``"<stage name>/"``, e.g. ``dynamics/``)
     """
-    r = recipe(model)
-    if refit:
-        r["epochs"] = r.get("refit_epochs", r["epochs"])
-        r["dynamics_epochs"] = r.get("refit_dynamics_epochs", r.get("dynamics_epochs", 30))
-    decoupled = hasattr(model, "fit_dynamics")
-    history = training.fit(
-        model,
-        dataset,
-        plugins=() if decoupled else plugins,
-        epochs=r["epochs"] if epochs is None else epochs,
-        batch_size=r["batch_size"] if batch_size is None else batch_size,
-        lr=r["lr"] if lr is None else lr,
-        seed=seed,
-        progress_bar=progress_bar,
-        **fit_kwargs,
-    )
-    if decoupled:
-        n = r.get("dynamics_epochs", 30) if dynamics_epochs is None else dynamics_epochs
-        inner = model.fit_dynamics(
+    stages = _stages(model, bool(refit))
+    first = {"epochs": epochs, "batch_size": batch_size, "lr": lr}
+    stages[0] = replace(stages[0], **{k: v for k, v in first.items() if v is not None})
+    if dynamics_epochs is not None:
+        stages = [replace(s, epochs=dynamics_epochs) if s.name == "dynamics" else s for s in stages]
+    history: list[dict[str, float]] = []
+    for i, stage in enumerate(stages):
+        h = run_stage(
+            model,
+            stage,
             dataset,
-            epochs=n,
-            batch_size=r.get("dynamics_batch_size", 256),
-            lr=r.get("dynamics_lr", 1e-3),
             plugins=plugins,
             seed=seed,
             progress_bar=progress_bar,
+            **fit_kwargs,
         )
-        history += [{f"dynamics/{k}": v for k, v in h.items()} for h in inner]
+        history += h if i == 0 else [{f"{stage.name}/{k}": v for k, v in e.items()} for e in h]
     return history

@@ -62,7 +62,8 @@ def _whole(value: Any, name: str, example: str) -> int:
 
 
 def _image_grid(model: WorldModel, batch: Mapping[str, torch.Tensor]) -> np.ndarray:
-    """Rows: o_t, reconstruction, o_{t+1}, one-step prediction (last frame), as a uint8 HW array."""
+    """Rows: o_t, reconstruction, o_{t+1}, one-step prediction (last frame), as a uint8 HW array
+    (a model with a decoder only: ``fit`` checks ``model.has_decoder``)."""
     with torch.no_grad():
         z = model.encode(batch["obs"]).loc
         recon = model.decode(z)
@@ -124,7 +125,7 @@ def fit(
     (``z = info["_z"]``, the encoder means); the sum is minimised, and after the optimiser step
     every plugin with an ``after_step(model)`` method gets it called (auto-β's dual update).
     Every info item is averaged per epoch, returned, and logged with SB3's logger (``train/*``,
-    ``controllability/*``, plus reconstruction and prediction images).
+    ``controllability/*``, plus reconstruction and prediction images for a model with a decoder).
 
     :param model: the world model (moved to ``device``; left in eval mode)
     :param dataset: a :class:`~ccmbrl.data.TransitionDataset` matching the model
@@ -154,7 +155,8 @@ def fit(
     :param logger: an SB3 ``Logger`` to record into (e.g. the agent's own)
     :param dump_logs: dump the logger after each epoch (default: only when fit made the logger)
     :param max_grad_norm: clip the gradient norm to this positive value (``None``: no clipping)
-    :param log_images: log reconstruction and prediction images each epoch
+    :param log_images: log reconstruction and prediction images each epoch (image models with
+        a decoder only: a decoder-free model, ``model.has_decoder`` false, trains without them)
     :param verbose: 1 also prints the per-epoch table to stdout
     :return: one dict per epoch with ``epoch``, ``train/n_updates``, ``time/samples_per_s`` and the
         mean of every info item
@@ -319,7 +321,7 @@ def fit(
                     if k != "epoch":
                         logger.record(k, v)
                 logger.record("train/epoch", epoch)
-                if log_images and len(model.obs_shape) == 3:
+                if log_images and len(model.obs_shape) == 3 and model.has_decoder:
                     model.eval()
                     grid = _image_grid(model, image_batch)
                     model.train()

@@ -197,3 +197,35 @@ def test_e2c_bad_options():
         E2C(SMALL, 1, jacobian="numeric")
     with pytest.raises(ValueError, match="lam"):
         E2C(SMALL, 1, lam=-1.0)
+
+
+def test_decode_is_optional_and_every_built_in_model_has_a_decoder():
+    from ccmbrl.models import FrameAE
+
+    for name in CONV_MODELS:
+        assert MODELS[name](SMALL, 1).has_decoder
+    assert FrameAE(SMALL, 1).has_decoder and MODELS["MLP"]((3,), 1).has_decoder
+
+    class Encoder(WorldModel):  # encode / transition / loss only
+        def transition(self, z, a):
+            return z
+
+    model = Encoder(SMALL, 1, 2)
+    assert not model.has_decoder
+    with pytest.raises(NotImplementedError, match="Encoder has no decoder"):
+        model.decode(torch.zeros(1, 2))
+
+
+def test_recipe_stages_follow_train_defaults():
+    from ccmbrl.models import FrameAE
+    from ccmbrl.recipes import Stage
+
+    assert E2C(SMALL, 1).recipe_stages() == [Stage("model", 10, 32, 2e-3)]
+    model = FrameAE(SMALL, 1)
+    assert model.recipe_stages() == [
+        Stage("model", 15, 128, 1e-3, plugins=False),
+        Stage("dynamics", 60, 256, 1e-3, fit_kwargs=False, method="fit_dynamics"),
+    ]
+    assert [s.epochs for s in model.recipe_stages(refit=True)] == [3, 100]
+    with pytest.raises(TypeError):  # the base class's defaults are read-only
+        WorldModel.train_defaults["epochs"] = 1

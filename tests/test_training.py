@@ -221,3 +221,82 @@ def test_reconstruction_beats_mean_image(pendulum, trained):
     baseline = torch.nn.functional.binary_cross_entropy(mean, x, reduction="sum").item() / len(x)
     recon = evaluate(trained[0.0], test)["train/recon_bce"]
     assert recon < 0.8 * baseline, (recon, baseline)
+
+
+# -- the recipe: declared stages run in order by train_model (issue 19) -------------------------
+def _record_stages(monkeypatch):
+    """Replace ``fit`` and ``FrameAE.fit_dynamics`` by recorders of each stage's arguments."""
+    from ccmbrl import training
+    from ccmbrl.models import FrameAE
+
+    calls = []
+
+    def fake_fit(model, dataset, **kw):
+        calls.append(("fit", type(model).__name__, kw))
+        return [{"train/loss": 0.0}] * kw["epochs"]
+
+    def fake_fit_dynamics(self, dataset, **kw):
+        calls.append(("fit_dynamics", type(self).__name__, kw))
+        return [{"train/loss": 0.0}] * kw["epochs"]
+
+    monkeypatch.setattr(training, "fit", fake_fit)
+    monkeypatch.setattr(FrameAE, "fit_dynamics", fake_fit_dynamics)
+    return calls
+
+
+def _settings(kw):
+    return {k: kw[k] for k in ("epochs", "batch_size", "lr")}
+
+
+def test_train_model_runs_frame_ae_stages_with_the_same_settings(monkeypatch):
+    from ccmbrl.models import FrameAE
+    from ccmbrl.recipes import train_model
+
+    calls = _record_stages(monkeypatch)
+    model = FrameAE.for_env("ccmbrl/PixelPendulum-v1")
+    assert [s.name for s in model.recipe_stages()] == ["model", "dynamics"]
+    plugins = [ControllabilityLoss(beta=0.5)]
+    history = train_model(model, None, plugins=plugins, seed=7, tensorboard_log="runs")
+    (first, *_, fit_kw), (second, *_, dyn_kw) = calls
+    assert (first, second) == ("fit", "fit_dynamics")  # autoencoder, then latent dynamics
+    assert _settings(fit_kw) == {"epochs": 15, "batch_size": 128, "lr": 1e-3}
+    assert fit_kw["plugins"] == () and fit_kw["tensorboard_log"] == "runs" and fit_kw["seed"] == 7
+    assert _settings(dyn_kw) == {"epochs": 60, "batch_size": 256, "lr": 1e-3}
+    assert dyn_kw["plugins"] == plugins and "tensorboard_log" not in dyn_kw and dyn_kw["seed"] == 7
+    assert len(history) == 75 and all(set(h) == {"dynamics/train/loss"} for h in history[15:])
+
+    calls.clear()  # the agent's refits, and the caller's overrides
+    train_model(model, None, refit=True)
+    assert [_settings(kw)["epochs"] for *_, kw in calls] == [3, 100]
+    calls.clear()
+    train_model(model, None, epochs=2, batch_size=64, lr=5e-4, dynamics_epochs=4)
+    assert [_settings(kw) for *_, kw in calls] == [
+        {"epochs": 2, "batch_size": 64, "lr": 5e-4},
+        {"epochs": 4, "batch_size": 256, "lr": 1e-3},
+    ]
+
+
+@pytest.mark.parametrize(
+    "name, settings",
+    [
+        ("E2C", {"epochs": 10, "batch_size": 32, "lr": 2e-3}),
+        ("AE", {"epochs": 20, "batch_size": 256, "lr": 3e-4}),  # the generic recipe
+        ("MLP", {"epochs": 100, "batch_size": 256, "lr": 1e-3}),
+    ],
+)
+def test_train_model_runs_one_stage_models_with_the_same_settings(monkeypatch, name, settings):
+    from ccmbrl.recipes import GENERIC, train_model
+
+    assert GENERIC == {"epochs": 20, "batch_size": 256, "lr": 3e-4}
+    calls = _record_stages(monkeypatch)
+    shape = (3,) if name == "MLP" else SMALL
+    model = MODELS[name](shape, 1)
+    assert [s.name for s in model.recipe_stages()] == ["model"]
+    plugins = [ControllabilityLoss(beta=0.5)]
+    train_model(model, None, plugins=plugins, seed=1, logger="L", dynamics_epochs=9)
+    ((kind, cls, kw),) = calls  # dynamics_epochs has no stage to go to
+    assert (kind, cls) == ("fit", name) and _settings(kw) == settings
+    assert kw["plugins"] == plugins and kw["logger"] == "L" and kw["seed"] == 1
+    calls.clear()
+    train_model(model, None, refit=True)  # no refit_epochs declared: the same epochs
+    assert [_settings(kw) for *_, kw in calls] == [settings]

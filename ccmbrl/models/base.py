@@ -1,6 +1,8 @@
 """The world-model interface every model in ccmbrl implements.
 
-Also the model registry (:data:`MODELS`); the action conversions live in
+Also the model registry (:data:`MODELS`) and the training-recipe :class:`Stage` a model declares
+(:meth:`WorldModel.recipe_stages`, run by :func:`ccmbrl.recipes.train_model`); the action
+conversions live in
 :mod:`ccmbrl.models.actions` and the file format of ``save`` / ``load`` in
 :mod:`ccmbrl.models.checkpoint`.
 """
@@ -10,8 +12,10 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from types import MappingProxyType
+from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
 import torch
@@ -26,6 +30,57 @@ from ccmbrl.models.checkpoint import read_checkpoint, write_checkpoint
 MODELS: dict[str, type[WorldModel]] = {}
 
 _M = TypeVar("_M", bound="type[WorldModel]")
+
+#: The training settings of a model whose ``train_defaults`` leave them out.
+TRAIN_DEFAULTS: dict[str, Any] = {"epochs": 20, "batch_size": 256, "lr": 3e-4}
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One step of a model's training recipe; :func:`ccmbrl.recipes.train_model` runs a model's
+    :meth:`WorldModel.recipe_stages` in order.
+
+    A stage is run as ``fit(model, dataset, epochs=, batch_size=, lr=, plugins=, seed=,
+    progress_bar=, **fit_kwargs)`` (:func:`ccmbrl.training.fit`), or, with ``method``, as the
+    model's own method of that name called with the same arguments (less ``model``), which
+    returns its history like ``fit`` (e.g. :meth:`~ccmbrl.models.FrameAE.fit_dynamics`: the
+    latent dynamics on the frozen encoder's codes).
+
+    :param name: the stage's name (``"model"``, ``"dynamics"``, …); the history of every stage but
+        the first is returned with its keys prefixed ``"<name>/"``
+    :param epochs: passes over the data
+    :param batch_size: mini-batch size
+    :param lr: learning rate
+    :param plugins: whether the caller's loss plugins (e.g. ``ControllabilityLoss``) apply in this
+        stage: in a decoupled recipe, the stage that learns the latent dynamics
+    :param fit_kwargs: whether the caller's further ``fit`` arguments (``logger``,
+        ``tensorboard_log``, ``checkpoint``, ``resume``, ``callback``, ``device``, …) go to this
+        stage
+    :param method: name of the model's method that runs this stage; ``None``: ``fit`` on the
+        model itself
+    """
+
+    name: str
+    epochs: int
+    batch_size: int
+    lr: float
+    plugins: bool = True
+    fit_kwargs: bool = True
+    method: str | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name or "/" in self.name:
+            raise ValueError(
+                f"Stage name={self.name!r} must be a non-empty string without '/', "
+                "e.g. 'model' or 'dynamics' (it prefixes the stage's history keys)"
+            )
+        if self.method is not None and (
+            not isinstance(self.method, str) or not self.method.isidentifier()
+        ):
+            raise ValueError(
+                f"Stage method={self.method!r} must name a method of the model, e.g. "
+                "'fit_dynamics', or be None (train the model itself with fit)"
+            )
 
 
 def register_model(cls: _M, name: str | None = None) -> _M:
@@ -70,8 +125,11 @@ def _base_id(env: gym.Env) -> str | None:
 class WorldModel(nn.Module):
     """Base class of latent dynamics models: ``z' = transition(z, a)`` learned from pixels.
 
-    Subclasses implement :meth:`encode`, :meth:`decode`, :meth:`transition` and :meth:`loss`;
-    :meth:`linearize` defaults to batched autograd Jacobians of :meth:`transition`.
+    Subclasses implement :meth:`encode`, :meth:`transition` and :meth:`loss`; :meth:`decode` is
+    optional (a decoder-free model, e.g. a contrastive or latent-consistency one, leaves it out,
+    and :attr:`has_decoder` is then ``False``: image logs and pixel predictions are skipped);
+    :meth:`linearize` defaults to batched autograd Jacobians of :meth:`transition`. The training
+    recipe is :attr:`train_defaults`, turned into ordered stages by :meth:`recipe_stages`.
     Actions inside a model are already in model space (Box scaled to [-1, 1], Discrete one-hot);
     see :func:`to_model_action`.
 
@@ -87,6 +145,10 @@ class WorldModel(nn.Module):
     has_reward: bool = False
     #: Dimensions of the observations :meth:`for_spaces` accepts: 3 for images, 1 for states.
     obs_ndim: int = 3
+    #: The training recipe's settings over :data:`TRAIN_DEFAULTS` (see :meth:`recipe_stages`):
+    #: ``epochs``, ``batch_size``, ``lr``, optionally ``refit_epochs``, and for a decoupled model
+    #: ``dynamics_epochs`` (``dynamics_batch_size``, ``dynamics_lr``, ``refit_dynamics_epochs``).
+    train_defaults: ClassVar[Mapping[str, Any]] = MappingProxyType({})
 
     def __init__(self, obs_shape: tuple[int, ...], action_dim: int, latent_dim: int) -> None:
         super().__init__()
@@ -117,10 +179,23 @@ class WorldModel(nn.Module):
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """Pixel probabilities in [0, 1] of shape ``(..., F, H, W)`` for latents ``(..., n)``.
 
+        Optional: a model without a decoder leaves it out (:attr:`has_decoder` is ``False``).
+
         :param z: latents
         :return: probabilities
+        :raises NotImplementedError: the model has no decoder
         """
-        raise NotImplementedError
+        raise NotImplementedError(
+            f"{type(self).__name__} has no decoder (has_decoder is False): it cannot turn latents "
+            "into images; check model.has_decoder before decoding, or use a model with decode(z) "
+            "(e.g. FrameAE or E2C) for image logs and pixel predictions"
+        )
+
+    @property
+    def has_decoder(self) -> bool:
+        """Whether :meth:`decode` is implemented (the class overrides it). A model that overrides
+        ``decode`` only to raise sets ``has_decoder = False`` on its class."""
+        return type(self).decode is not WorldModel.decode
 
     def transition(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Mean of the next latent for latents ``(..., n)`` and model actions ``(..., m)``.
@@ -175,6 +250,40 @@ class WorldModel(nn.Module):
         :param data: the dataset's tensors
         """
         return None
+
+    # -- training recipe -----------------------------------------------------------------------
+    def recipe_stages(self, *, refit: bool = False) -> list[Stage]:
+        """The model's training recipe: the stages :func:`ccmbrl.recipes.train_model` runs in
+        order, with the settings of :attr:`train_defaults` (over :data:`TRAIN_DEFAULTS`).
+
+        The default is one stage, ``"model"`` (``fit`` on the model, with the plugins). A
+        ``train_defaults`` with ``dynamics_epochs`` declares the decoupled recipe: ``"model"``
+        (without the plugins), then ``"dynamics"``, run by the model's ``fit_dynamics`` (batch
+        size ``dynamics_batch_size``, default 256; learning rate ``dynamics_lr``, default 1e-3;
+        the plugins apply there). Override it for any other recipe.
+
+        :param refit: the stages of a refit of an already trained model (the agent's refits):
+            ``refit_epochs`` / ``refit_dynamics_epochs`` replace the epochs where declared
+        :return: the stages, in order
+        """
+        r = {**TRAIN_DEFAULTS, **dict(self.train_defaults or {})}
+        epochs = r.get("refit_epochs", r["epochs"]) if refit else r["epochs"]
+        if "dynamics_epochs" not in r:
+            return [Stage("model", epochs, r["batch_size"], r["lr"])]
+        dynamics_epochs = r["dynamics_epochs"]
+        if refit:
+            dynamics_epochs = r.get("refit_dynamics_epochs", dynamics_epochs)
+        return [
+            Stage("model", epochs, r["batch_size"], r["lr"], plugins=False),
+            Stage(
+                "dynamics",
+                dynamics_epochs,
+                r.get("dynamics_batch_size", 256),
+                r.get("dynamics_lr", 1e-3),
+                fit_kwargs=False,
+                method="fit_dynamics",
+            ),
+        ]
 
     # -- defaults ------------------------------------------------------------------------------
     def linearize(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
