@@ -72,6 +72,9 @@ class StateOracle(WorldModel):
         (only recorded, never read); default ``(2, 48, 48)`` Pendulum, ``(2, 80, 80)`` CartPole
     """
 
+    #: no pixels: its "latent" is the true state (render states with ``ccmbrl.envs.render_states``)
+    has_decoder = False
+
     def __init__(
         self,
         base_id: str = "Pendulum-v1",

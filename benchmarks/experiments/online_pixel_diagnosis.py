@@ -3,7 +3,8 @@ protocol, then refit only its inner dynamics on uniform-state data and run it ag
 
 RDE=100 python benchmarks/experiments/online_pixel_diagnosis.py 5000 [out.pt]
 
-``RDE`` overrides ``FrameAE.train_defaults["refit_dynamics_epochs"]`` for the run.
+``RDE`` sets the refits' ``refit_dynamics_epochs`` for the run (a FrameAE subclass with that
+recipe: the library's defaults stay as they are for every other caller).
 """
 
 import os
@@ -21,8 +22,13 @@ from ccmbrl.models import FrameAE
 from ccmbrl.planning import RewardObjective, make_planner
 
 torch.set_num_threads(1)
+model_class = FrameAE
 if os.environ.get("RDE"):
-    FrameAE.train_defaults["refit_dynamics_epochs"] = int(os.environ["RDE"])
+
+    class model_class(FrameAE):  # noqa: N801  (the same model with another refit recipe)
+        train_defaults = {**FrameAE.train_defaults, "refit_dynamics_epochs": int(os.environ["RDE"])}
+
+
 steps = int(sys.argv[1])
 out = sys.argv[2] if len(sys.argv) > 2 else "online_pixel_model.pt"
 env_id = "ccmbrl/PixelPendulum-v1"  # Gymnasium's dt = 0.05: the protocol runs 100 steps, H = 40
@@ -36,7 +42,7 @@ def swingup(model):
     return r["time_in_goal"]
 
 
-agent = MPCAgent(env=env_id, seed=0)
+agent = MPCAgent(model_class, env=env_id, seed=0)
 t = time.perf_counter()
 agent.learn(steps)
 print(

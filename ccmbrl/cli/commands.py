@@ -193,7 +193,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         resume=resume,
         progress_bar=not args.quiet,
     )
-    if hasattr(model, "fit_dynamics"):  # the recipe refitted the dynamics after the checkpoints
+    if len(model.recipe_stages()) > 1:  # later stages ran after the first one's checkpoints
         model.save(ckpt)
     last = {k: round(v, 4) for k, v in history[-1].items() if isinstance(v, float)}
     print(f"model written to {ckpt}; last epoch: {json.dumps(last)}")

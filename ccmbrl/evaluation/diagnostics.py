@@ -197,9 +197,10 @@ def prediction_error(
 
     Start states come from the env's state sampler (seeded), actions are seeded random actions.
     ``pred_error_k`` is the mean per-pixel binary cross-entropy of the decoded ``z_k`` against
-    the true observation; ``pred_state_error_k`` (with a ``probe``) the RMS error of the probe's
-    state features (:func:`state_features`) of ``z_k`` against the true state. Trajectories that
-    terminate early contribute only the steps they reach.
+    the true observation (NaN for a model without a decoder); ``pred_state_error_k`` (with a
+    ``probe``) the RMS error of the probe's state features (:func:`state_features`) of ``z_k``
+    against the true state. Trajectories that terminate early contribute only the steps they
+    reach.
 
     :param model: the world model
     :param env: its pixel env
@@ -223,12 +224,19 @@ def prediction_error(
         if T == 0:
             continue
         zs = open_loop_latents(model, obs[0], acts[:T], env.action_space)
-        with torch.no_grad():
-            # a diverged open-loop prediction (inf/NaN latents) counts as an uninformative 0.5
-            p = torch.nan_to_num(model.decode(zs[1:]).double(), nan=0.5).clamp(1e-6, 1 - 1e-6)
-        target = torch.as_tensor(obs[1:], dtype=torch.float64) / 255.0
-        per_step = torch.nn.functional.binary_cross_entropy(p, target, reduction="none")
-        per_step = per_step.flatten(1).mean(1)
+        per_step = torch.full((T,), math.nan, dtype=torch.float64)  # no decoder: no image error
+        if model.has_decoder:
+            with torch.no_grad():
+                # a diverged open-loop prediction (inf/NaN latents) counts as an uninformative 0.5
+                p = torch.nan_to_num(model.decode(zs[1:]).double(), nan=0.5)
+            target = torch.as_tensor(obs[1:], dtype=torch.float64) / 255.0
+            per_step = (
+                torch.nn.functional.binary_cross_entropy(
+                    p.clamp(1e-6, 1 - 1e-6), target, reduction="none"
+                )
+                .flatten(1)
+                .mean(1)
+            )
         if probe is not None:
             feat_err = probe.predict(zs[1:]) - state_features(states[1:], base)
             rms = np.sqrt(np.mean(feat_err**2, -1))
@@ -237,6 +245,7 @@ def prediction_error(
             if probe is not None:
                 serr[k].append(float(rms[k]))
     out = {f"pred_error_{k + 1}": float(np.mean(v)) if v else math.nan for k, v in enumerate(bce)}
+    # (NaN for a model without a decoder: its predictions are latents, never images)
     serr = [[e for e in v if math.isfinite(e)] for v in serr]  # diverged latents are left out
     if probe is not None:
         out.update(

@@ -64,6 +64,12 @@ def prediction_strip(
             f"the env ended after {len(obs) - 1} steps, before row t{k}: pick earlier rows "
             "or a start state that does not terminate"
         )
+    undecodable = [label for label, model in models.items() if not model.has_decoder]
+    if undecodable:
+        raise ValueError(
+            f"models {undecodable} have no decoder (has_decoder is False), so their predictions "
+            "cannot be drawn as images: leave them out of the strip"
+        )
     columns = {"true": obs[:, -1].astype(np.float64) / 255.0}
     for label, model in models.items():
         zs = open_loop_latents(model, obs[0], acts, env.action_space)

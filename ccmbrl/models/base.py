@@ -146,8 +146,8 @@ class WorldModel(nn.Module):
     #: Dimensions of the observations :meth:`for_spaces` accepts: 3 for images, 1 for states.
     obs_ndim: int = 3
     #: The training recipe's settings over :data:`TRAIN_DEFAULTS` (see :meth:`recipe_stages`):
-    #: ``epochs``, ``batch_size``, ``lr``, optionally ``refit_epochs``, and for a decoupled model
-    #: ``dynamics_epochs`` (``dynamics_batch_size``, ``dynamics_lr``, ``refit_dynamics_epochs``).
+    #: ``epochs``, ``batch_size``, ``lr``, optionally ``refit_epochs``; a model with a recipe of
+    #: its own (FrameAE) keeps its further stages' settings here too.
     train_defaults: ClassVar[Mapping[str, Any]] = MappingProxyType({})
 
     def __init__(self, obs_shape: tuple[int, ...], action_dim: int, latent_dim: int) -> None:
@@ -256,34 +256,17 @@ class WorldModel(nn.Module):
         """The model's training recipe: the stages :func:`ccmbrl.recipes.train_model` runs in
         order, with the settings of :attr:`train_defaults` (over :data:`TRAIN_DEFAULTS`).
 
-        The default is one stage, ``"model"`` (``fit`` on the model, with the plugins). A
-        ``train_defaults`` with ``dynamics_epochs`` declares the decoupled recipe: ``"model"``
-        (without the plugins), then ``"dynamics"``, run by the model's ``fit_dynamics`` (batch
-        size ``dynamics_batch_size``, default 256; learning rate ``dynamics_lr``, default 1e-3;
-        the plugins apply there). Override it for any other recipe.
+        The default is one stage, ``"model"`` (``fit`` on the model, with the plugins). A model
+        with another recipe overrides this (FrameAE: the autoencoder, then its latent dynamics
+        on the frozen codes).
 
         :param refit: the stages of a refit of an already trained model (the agent's refits):
-            ``refit_epochs`` / ``refit_dynamics_epochs`` replace the epochs where declared
+            ``refit_epochs`` replaces the epochs where declared
         :return: the stages, in order
         """
         r = {**TRAIN_DEFAULTS, **dict(self.train_defaults or {})}
         epochs = r.get("refit_epochs", r["epochs"]) if refit else r["epochs"]
-        if "dynamics_epochs" not in r:
-            return [Stage("model", epochs, r["batch_size"], r["lr"])]
-        dynamics_epochs = r["dynamics_epochs"]
-        if refit:
-            dynamics_epochs = r.get("refit_dynamics_epochs", dynamics_epochs)
-        return [
-            Stage("model", epochs, r["batch_size"], r["lr"], plugins=False),
-            Stage(
-                "dynamics",
-                dynamics_epochs,
-                r.get("dynamics_batch_size", 256),
-                r.get("dynamics_lr", 1e-3),
-                fit_kwargs=False,
-                method="fit_dynamics",
-            ),
-        ]
+        return [Stage("model", epochs, r["batch_size"], r["lr"])]
 
     # -- defaults ------------------------------------------------------------------------------
     def linearize(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

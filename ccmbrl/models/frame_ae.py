@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from types import MappingProxyType
 from typing import Any
 
 import gymnasium as gym
@@ -25,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ccmbrl.models.base import WorldModel, register_model
+from ccmbrl.models.base import Stage, WorldModel, register_model
 from ccmbrl.models.mlp import MLP, mlp
 
 
@@ -115,14 +116,18 @@ class FrameAE(WorldModel):
     #: autoencoder (the first fit's 15 on every refit would cost more than SAC's whole run) and
     #: 100 of the cheap latent dynamics (measured online: 20 left the swing-up at 0.008
     #: time-in-goal and a return of −805, 100 gave 0.240 and −521, at no extra wall time).
-    train_defaults = {
-        "epochs": 15,
-        "batch_size": 128,
-        "lr": 1e-3,
-        "dynamics_epochs": 60,
-        "refit_epochs": 3,
-        "refit_dynamics_epochs": 100,
-    }
+    train_defaults = MappingProxyType(
+        {  # read-only: a script cannot change it for every caller
+            "epochs": 15,
+            "batch_size": 128,
+            "lr": 1e-3,
+            "dynamics_epochs": 60,
+            "dynamics_batch_size": 256,
+            "dynamics_lr": 1e-3,
+            "refit_epochs": 3,
+            "refit_dynamics_epochs": 100,
+        }
+    )
 
     #: The inner dynamics' defaults (measured on two encoders, docs/why-control.md): ReLU plans
     #: better on keypoint codes than SiLU (swing-up 0.55 → 0.64 and 0.36 → 0.52) and is cheaper;
@@ -223,6 +228,33 @@ class FrameAE(WorldModel):
             **task.pixel_model_kwargs,
             "dynamics_kwargs": {"termination": bool(task.terminates)},
         }
+
+    def recipe_stages(self, *, refit: bool = False) -> list[Stage]:
+        """The decoupled recipe: ``"model"`` (the autoencoder and its dynamics, without the loss
+        plugins), then ``"dynamics"`` (:meth:`fit_dynamics` on the frozen codes, where the
+        plugins — e.g. the controllability regulariser — apply), with :attr:`train_defaults`.
+
+        :param refit: a refit of a trained model: ``refit_epochs`` / ``refit_dynamics_epochs``
+        :return: the two stages
+        """
+        r = self.train_defaults
+        return [
+            Stage(
+                "model",
+                r["refit_epochs"] if refit else r["epochs"],
+                r["batch_size"],
+                r["lr"],
+                plugins=False,
+            ),
+            Stage(
+                "dynamics",
+                r["refit_dynamics_epochs"] if refit else r["dynamics_epochs"],
+                r["dynamics_batch_size"],
+                r["dynamics_lr"],
+                fit_kwargs=False,
+                method="fit_dynamics",
+            ),
+        ]
 
     def config(self) -> dict[str, Any]:
         """JSON-serialisable constructor arguments."""
