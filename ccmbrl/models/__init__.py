@@ -4,6 +4,7 @@
 from ccmbrl.models.ae import AE
 from ccmbrl.models.base import (
     MODELS,
+    Stage,
     WorldModel,
     from_model_action,
     model_class,
@@ -37,6 +38,7 @@ __all__ = [
     "MLP",
     "MODELS",
     "PRESETS",
+    "Stage",
     "WorldModel",
     "default_model_name",
     "from_model_action",
