@@ -17,12 +17,18 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 import torch
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from torchrl.data import TensorDictReplayBuffer
 
 from ccmbrl.agents._io import load_agent, load_buffer, save_agent, save_buffer, set_env_checked
-from ccmbrl.agents._logging import dump_logs, warn_if_never_trained
+from ccmbrl.agents._logging import (
+    ReturnProgressBarCallback,
+    dump_logs,
+    last_losses,
+    warn_if_never_trained,
+)
 from ccmbrl.agents._setup import (
     check_arguments,
     check_spaces,
@@ -176,6 +182,9 @@ class MPCAgent(BaseAlgorithm):
         self.buffer_size = int(buffer_size)
         self._seed_dataset = dataset
         self._last_fit_timestep: int | None = None
+        #: the last epoch's losses of the last refit (``loss``, and ``dynamics_loss`` for a
+        #: decoupled model): what the ``learn(progress_bar=True)`` bar shows
+        self._last_fit_losses: dict[str, float] = {}
         self.replay_buffer: TensorDictReplayBuffer | None = None
 
         if self.env is not None:
@@ -212,6 +221,7 @@ class MPCAgent(BaseAlgorithm):
             "_buffer_dir",
             "_buffer_cleanup",
             "_explorer",
+            "_last_fit_losses",
         ]
 
     # -- training ------------------------------------------------------------------------------
@@ -222,7 +232,7 @@ class MPCAgent(BaseAlgorithm):
         dataset = self.buffer_dataset()
         lr = float(self.lr_schedule(self._current_progress_remaining))
         self.policy.set_training_mode(True)
-        train_model(
+        history = train_model(
             self.policy.world_model,
             dataset,
             plugins=self.plugins,
@@ -236,6 +246,7 @@ class MPCAgent(BaseAlgorithm):
             logger=self.logger,
         )
         self.policy.set_training_mode(False)
+        self._last_fit_losses = last_losses(history)
         self._n_updates += 1
         self._last_fit_timestep = self.num_timesteps
         self.logger.record("train/learning_rate", lr)
@@ -249,6 +260,23 @@ class MPCAgent(BaseAlgorithm):
             return False
         last = self._last_fit_timestep
         return last is None or self.num_timesteps - last >= self.train_freq
+
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        """SB3's callback setup, with :class:`~ccmbrl.agents._logging.ReturnProgressBarCallback`
+        (steps, mean episode return, last refit's loss) as the ``progress_bar=True`` bar.
+
+        :param callback: callback(s) of ``learn``
+        :param progress_bar: add the progress bar
+        :return: one callback calling them all
+        """
+        if isinstance(callback, list):
+            callback = CallbackList(callback)
+        if not isinstance(callback, BaseCallback):
+            callback = ConvertCallback(callback)
+        if progress_bar:
+            callback = CallbackList([callback, ReturnProgressBarCallback()])
+        callback.init_callback(self)
+        return callback
 
     def _setup_learn(
         self,
@@ -277,12 +305,19 @@ class MPCAgent(BaseAlgorithm):
     ) -> SelfMPCAgent:
         """Collect experience and refit the world model, following SB3's ``learn`` protocol.
 
+        With several envs (a VecEnv), every step stores one transition per env, in the VecEnv's
+        order, and ``total_timesteps``, ``learning_starts`` and ``train_freq`` count transitions
+        summed over the envs (SB3's off-policy algorithms count ``train_freq`` in VecEnv steps),
+        so a refit sees the same amount of new data whatever the number of envs.
+
         :param total_timesteps: env steps to take (summed over the VecEnv's envs)
         :param callback: SB3 callback(s) (``EvalCallback``, ``CheckpointCallback``, …)
         :param log_interval: dump the logs every ``log_interval`` episodes
         :param tb_log_name: run folder name prefix: ``<tensorboard_log>/<tb_log_name>_<N>``
         :param reset_num_timesteps: start the step count (and a new run folder) from zero
-        :param progress_bar: show a tqdm/rich progress bar
+        :param progress_bar: show SB3's tqdm/rich progress bar over the env steps, with the mean
+            episode return and the last refit's loss in its postfix
+            (:class:`~ccmbrl.agents._logging.ReturnProgressBarCallback`)
         :return: the trained agent
         """
         if (
