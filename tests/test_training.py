@@ -267,7 +267,7 @@ def test_train_model_runs_frame_ae_stages_with_the_same_settings(monkeypatch):
 
     calls.clear()  # the agent's refits, and the caller's overrides
     train_model(model, None, refit=True)
-    assert [_settings(kw)["epochs"] for *_, kw in calls] == [3, 100]
+    assert [_settings(kw)["epochs"] for *_, kw in calls] == [15, 100]
     calls.clear()
     train_model(model, None, epochs=2, batch_size=64, lr=5e-4, dynamics_epochs=4)
     assert [_settings(kw) for *_, kw in calls] == [

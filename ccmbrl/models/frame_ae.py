@@ -112,10 +112,11 @@ class FrameAE(WorldModel):
     #: The recipe of :func:`ccmbrl.recipes.train_model`: 15 epochs of the autoencoder, then 60
     #: epochs of the inner dynamics on the frozen latents (measured on the pendulum swing-up,
     #: docs/why-control.md).
-    #: The agent's refits continue the trained model on the grown replay buffer: 3 passes of the
-    #: autoencoder (the first fit's 15 on every refit would cost more than SAC's whole run) and
-    #: 100 of the cheap latent dynamics (measured online: 20 left the swing-up at 0.008
-    #: time-in-goal and a return of −805, 100 gave 0.240 and −521, at no extra wall time).
+    #: The agent's refits continue the trained model on the grown replay buffer: 15 passes of the
+    #: autoencoder — what every online result in docs/why-control.md §6 ran with (the agent
+    #: fills ``n_epochs`` from the first fit's ``epochs``; 3 passes learned worse, see
+    #: docs/agent.md) — and 100 of the cheap latent dynamics (measured online: 20 left the
+    #: swing-up at 0.008 time-in-goal and a return of −805, 100 gave 0.240 and −521).
     train_defaults = MappingProxyType(
         {  # read-only: a script cannot change it for every caller
             "epochs": 15,
@@ -124,7 +125,7 @@ class FrameAE(WorldModel):
             "dynamics_epochs": 60,
             "dynamics_batch_size": 256,
             "dynamics_lr": 1e-3,
-            "refit_epochs": 3,
+            "refit_epochs": 15,
             "refit_dynamics_epochs": 100,
         }
     )
