@@ -16,6 +16,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from helpers import tiny_dataset
 from stable_baselines3.common import save_util
 
 import ccmbrl  # noqa: F401
@@ -30,17 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _tiny(n: int = 16, seed: int = 0) -> TransitionDataset:
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.randint(0, 256, (n, *SHAPE), dtype=torch.uint8, generator=g)
-    return TransitionDataset.from_tensors(
-        obs=obs,
-        action=torch.rand(n, 1, generator=g) * 4 - 2,
-        next_obs=obs.roll(1, 0),
-        reward=torch.rand(n, generator=g),
-        observation_space=gym.spaces.Box(0, 255, SHAPE, np.uint8),
-        action_space=BOX,
-        env_id="ccmbrl/PixelPendulum-v1",
-        meta={"seed": seed},
+    return tiny_dataset(
+        n, seed=seed, reward=True, env_id="ccmbrl/PixelPendulum-v1", meta={"seed": seed}
     )
 
 

@@ -19,6 +19,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from helpers import tiny_dataset
 
 import ccmbrl  # noqa: F401
 from ccmbrl import cli
@@ -33,15 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _tiny(n: int = 24) -> TransitionDataset:
-    g = torch.Generator().manual_seed(0)
-    obs = torch.randint(0, 256, (n, *SHAPE), dtype=torch.uint8, generator=g)
-    return TransitionDataset.from_tensors(
-        obs=obs,
-        action=torch.rand(n, 1, generator=g) * 4 - 2,
-        next_obs=obs.roll(1, 0),
-        observation_space=gym.spaces.Box(0, 255, SHAPE, np.uint8),
-        action_space=BOX,
-    )
+    return tiny_dataset(n)
 
 
 def _model() -> E2C:
@@ -97,8 +90,19 @@ def test_resume_refuses_other_settings_and_plain_model_files(tmp_path):
 def test_cli_train_resume_continues_to_the_uninterrupted_weights(tmp_path, capsys):
     def train(*extra):
         argv = [
-            "train", "--env", "ccmbrl/PixelPendulum-v1", "--model", "E2C", "--n", "48",
-            "--batch-size", "16", "--tensorboard-log", str(tmp_path / "runs"), "-q", *extra,
+            "train",
+            "--env",
+            "ccmbrl/PixelPendulum-v1",
+            "--model",
+            "E2C",
+            "--n",
+            "48",
+            "--batch-size",
+            "16",
+            "--tensorboard-log",
+            str(tmp_path / "runs"),
+            "-q",
+            *extra,
         ]  # fmt: skip  (E2C: one fit; FrameAE's final save after its dynamics stage is a model)
         assert cli.main(argv) == 0, capsys.readouterr().err
 

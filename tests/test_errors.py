@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from helpers import tiny_dataset
 
 import ccmbrl  # noqa: F401  (registers the ccmbrl/ ids)
 from ccmbrl import cli
@@ -30,20 +31,7 @@ PENDULUM = "ccmbrl/PixelPendulum-v1"
 
 
 def _tiny(n: int = 16, seed: int = 0, action_space: gym.Space = BOX, **kw) -> TransitionDataset:
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.randint(0, 256, (n, *SHAPE), dtype=torch.uint8, generator=g)
-    if isinstance(action_space, gym.spaces.Discrete):
-        action = torch.randint(0, action_space.n, (n,), generator=g)
-    else:
-        action = torch.rand(n, 1, generator=g) * 4 - 2
-    return TransitionDataset.from_tensors(
-        obs=obs,
-        action=action,
-        next_obs=obs.roll(1, 0),
-        observation_space=gym.spaces.Box(0, 255, SHAPE, np.uint8),
-        action_space=action_space,
-        **kw,
-    )
+    return tiny_dataset(n, action_space=action_space, seed=seed, **kw)
 
 
 def _model() -> E2C:

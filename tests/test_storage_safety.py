@@ -17,10 +17,9 @@ import time
 import zipfile
 from pathlib import Path
 
-import gymnasium as gym
-import numpy as np
 import pytest
 import torch
+from helpers import tiny_dataset
 
 import ccmbrl._atomic
 from ccmbrl._atomic import atomic_write_text, is_stale, lock_path
@@ -40,17 +39,9 @@ _NAMESPACES = (
 
 
 def _tiny(n: int = 6, seed: int = 0) -> TransitionDataset:
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.randint(0, 256, (n, *SHAPE), dtype=torch.uint8, generator=g)
-    return TransitionDataset.from_tensors(
-        obs=obs,
-        action=torch.rand(n, 1, generator=g) * 4 - 2,
-        next_obs=obs.roll(1, 0),
-        reward=torch.rand(n, generator=g),
-        observation_space=gym.spaces.Box(0, 255, SHAPE, np.uint8),
-        action_space=gym.spaces.Box(-2.0, 2.0, (1,), np.float32),
-        env_id="ccmbrl/PixelPendulum-v1",
-        meta={"seed": seed, "dt": 0.05, "frames": 2, "sampler": "uniform"},
+    meta = {"seed": seed, "dt": 0.05, "frames": 2, "sampler": "uniform"}
+    return tiny_dataset(
+        n, shape=SHAPE, seed=seed, reward=True, env_id="ccmbrl/PixelPendulum-v1", meta=meta
     )
 
 

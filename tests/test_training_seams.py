@@ -1,4 +1,4 @@
-"""The narrow seams between a model and training: the model's loss → ``fit`` (``_z``), and the plugin hook."""
+"""The narrow seams between a model and training: the loss → ``fit`` (``_z``), the plugin hook."""
 
 from __future__ import annotations
 

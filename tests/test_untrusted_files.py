@@ -18,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from helpers import tiny_dataset
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import CheckpointCallback
 from stable_baselines3.common.save_util import load_from_zip_file
@@ -44,16 +45,7 @@ class Payload:
 
 
 def _tiny(n: int = 8) -> TransitionDataset:
-    g = torch.Generator().manual_seed(0)
-    obs = torch.randint(0, 256, (n, *SHAPE), dtype=torch.uint8, generator=g)
-    return TransitionDataset.from_tensors(
-        obs=obs,
-        action=torch.rand(n, 1, generator=g) * 4 - 2,
-        next_obs=obs.roll(1, 0),
-        observation_space=gym.spaces.Box(0, 255, SHAPE, np.uint8),
-        action_space=BOX,
-        env_id="ccmbrl/PixelPendulum-v1",
-    )
+    return tiny_dataset(n, env_id="ccmbrl/PixelPendulum-v1")
 
 
 def _v1_header(ds: TransitionDataset) -> dict:

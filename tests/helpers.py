@@ -1,0 +1,51 @@
+"""Small builders the test modules share."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from ccmbrl.data import TransitionDataset
+
+#: The action space of the tiny datasets: the pendulum's torque.
+BOX = gym.spaces.Box(-2.0, 2.0, (1,), np.float32)
+
+
+def tiny_dataset(
+    n: int = 16,
+    *,
+    shape: tuple[int, ...] = (2, 16, 16),
+    action_space: gym.Space = BOX,
+    seed: int = 0,
+    reward: bool = False,
+    **kwargs: Any,
+) -> TransitionDataset:
+    """A seeded dataset of random frames (``next_obs`` is ``obs`` rolled by one).
+
+    :param n: transitions
+    :param shape: observation shape ``(frames, H, W)``
+    :param action_space: a Box of one dimension or a Discrete space
+    :param seed: seed of the frames, actions and rewards (drawn in that order)
+    :param reward: also draw a reward per transition
+    :param kwargs: further ``TransitionDataset.from_tensors`` arguments (``env_id``, ``meta``)
+    :return: the dataset
+    """
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randint(0, 256, (n, *shape), dtype=torch.uint8, generator=g)
+    if isinstance(action_space, gym.spaces.Discrete):
+        action = torch.randint(0, action_space.n, (n,), generator=g)
+    else:
+        action = torch.rand(n, 1, generator=g) * 4 - 2
+    if reward:
+        kwargs["reward"] = torch.rand(n, generator=g)
+    return TransitionDataset.from_tensors(
+        obs=obs,
+        action=action,
+        next_obs=obs.roll(1, 0),
+        observation_space=gym.spaces.Box(0, 255, shape, np.uint8),
+        action_space=action_space,
+        **kwargs,
+    )
