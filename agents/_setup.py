@@ -23,6 +23,7 @@ from ccmbrl.envs import base_env_id, reset_to_state
 from ccmbrl.losses import ControllabilityLoss, check_beta
 from ccmbrl.models import MODELS, default_model_name
 from ccmbrl.models.base import WorldModel
+from ccmbrl.planning.horizon import DEFAULT_HORIZON, check_horizon, resolve_horizon
 from ccmbrl.planning.objectives import check_cost_weight
 from ccmbrl.recipes import recipe
 from ccmbrl.tasks import TASKS
@@ -161,15 +162,8 @@ def check_arguments(
     ):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
             raise ValueError(f"{name}={value!r} must be an integer >= {low}")
-    if horizon is not None and (
-        isinstance(horizon, (bool, np.bool_))
-        or not isinstance(horizon, (int, np.integer))
-        or horizon < 1
-    ):
-        raise ValueError(
-            f"horizon={horizon!r} must be a positive whole number of steps (e.g. horizon=10) "
-            "or None (the env's default)"
-        )
+    if horizon is not None:
+        check_horizon(horizon)
     if goal_state is not None:
         goal = np.asarray(goal_state)
         if goal.dtype.kind not in "biuf" or goal.ndim != 1 or not np.isfinite(goal).all():
@@ -256,8 +250,7 @@ def env_facts(
     base = base_env_id(probe)
     task = TASKS.get(base)
     default_goal = None if task is None else task.goal()
-    if horizon is None:  # envs without a registered task: 10 steps
-        horizon = 10 if task is None else task.default_horizon(task.env_dt(probe))
+    horizon = resolve_horizon(probe, horizon)  # the task's look-ahead at the env's dt
     if not need_goal:
         return EnvFacts(base, horizon, goal_state, None)
     if goal_state is None:
@@ -286,8 +279,7 @@ def env_base_id(env: Any) -> str | None:
     """
     try:
         if isinstance(env, str):
-            spec = gym.spec(env)
-            return spec.kwargs.get("base_env_id") or env
+            return base_env_id(env) if env in gym.registry else None
         if isinstance(env, VecEnv):
             try:
                 found = env.get_attr("base_env_id", indices=[0])[0]
@@ -407,7 +399,7 @@ def setup_model(agent: Any) -> None:
         agent.lr_schedule,
         world_model=model,
         planner=agent.planner,
-        horizon=agent.horizon if agent.horizon is not None else 10,
+        horizon=agent.horizon if agent.horizon is not None else DEFAULT_HORIZON,
         planner_kwargs=agent.planner_kwargs,
         cost_Q=agent.cost_Q,
         cost_R=agent.cost_R,

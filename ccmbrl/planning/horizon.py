@@ -9,13 +9,18 @@ import numpy as np
 
 from ccmbrl.tasks import TASKS, Task
 
-__all__ = ["DEFAULT_HORIZON", "resolve_horizon"]
+__all__ = ["DEFAULT_HORIZON", "check_horizon", "resolve_horizon"]
 
 #: The horizon of a planner built without one, and of an env that registers no task.
 DEFAULT_HORIZON = 10
 
 
-def _check_horizon(horizon: Any) -> int:
+def check_horizon(horizon: Any) -> int:
+    """A planning horizon, checked: a whole number of steps >= 1 (not a bool).
+
+    :param horizon: the value to check
+    :return: it, as an ``int``
+    """
     if (
         isinstance(horizon, (bool, np.bool_))
         or not isinstance(horizon, (int, np.integer))
@@ -46,7 +51,7 @@ def resolve_horizon(
     :return: horizon in steps
     """
     if horizon is not None:
-        return _check_horizon(horizon)
+        return check_horizon(horizon)
     task = env_or_task if isinstance(env_or_task, Task) else None
     if isinstance(env_or_task, str):
         task = TASKS.get(env_or_task)
