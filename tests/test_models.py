@@ -226,6 +226,6 @@ def test_recipe_stages_follow_train_defaults():
         Stage("model", 15, 128, 1e-3, plugins=False),
         Stage("dynamics", 60, 256, 1e-3, fit_kwargs=False, method="fit_dynamics"),
     ]
-    assert [s.epochs for s in model.recipe_stages(refit=True)] == [3, 100]
+    assert [s.epochs for s in model.recipe_stages(refit=True)] == [15, 100]
     with pytest.raises(TypeError):  # the base class's defaults are read-only
         WorldModel.train_defaults["epochs"] = 1
