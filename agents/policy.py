@@ -38,6 +38,14 @@ class MPCPolicy(BasePolicy):
     encoder mean and plans every env of the batch in one :class:`~ccmbrl.planning.MPCController`
     call (:attr:`controller`) against :attr:`cost`, returning each first action.
 
+    A recurrent world model (``world_model.is_recurrent``, e.g. an RSSM) is filtered instead of
+    encoded: the controller keeps each env's belief and the action it last returned for it,
+    updates the belief with every new observation (``world_model.update(belief, obs,
+    previous_action)``), plans from ``world_model.belief_latent(belief)``, and restarts the
+    beliefs of the envs whose ``episode_start`` is ``True`` (all of them in :meth:`reseed`). The
+    belief lives in the policy, not in ``predict``'s ``state``: call ``predict`` once per env
+    step, with ``episode_start``, as SB3's ``evaluate_policy`` and ``MPCAgent.learn`` do.
+
     ``deterministic`` (of ``predict``, ``evaluate_policy``, ``EvalCallback``): MPC has no action
     distribution to sample from, so it changes nothing; every call returns the first action of the
     plan the planner settles on. Sampling planners (random shooting, CEM, MPPI) draw candidate
@@ -159,7 +167,8 @@ class MPCPolicy(BasePolicy):
         return self.controller.optimizer
 
     def reseed(self) -> None:
-        """Forget every warm start and restart the planner's generator from its seed."""
+        """Forget every warm start (and a recurrent model's beliefs) and restart the planner's
+        generator from its seed."""
         self.controller.reset()
 
     def _params_key(self) -> tuple:
@@ -250,7 +259,8 @@ class MPCPolicy(BasePolicy):
             )
 
     def reset_episodes(self, episode_start: Any, deterministic: bool) -> None:
-        """Forget the warm start of envs that start an episode; reseed when all of them do.
+        """Forget the warm start (and a recurrent model's belief) of envs that start an
+        episode; reseed when all of them do.
 
         After a full reset the action is a function of the parameters, the observation and the
         seed only (the planner's generator restarts from its seed).
@@ -270,8 +280,9 @@ class MPCPolicy(BasePolicy):
         """SB3's ``predict`` with input validation and warm-start resets at episode starts.
 
         :param observation: one observation or a VecEnv batch
-        :param state: unused (no recurrent state), returned as is
-        :param episode_start: bool per env: ``True`` resets that env's warm start
+        :param state: unused, returned as is (a recurrent model's belief is kept by
+            :attr:`controller`, see the class docstring)
+        :param episode_start: bool per env: ``True`` resets that env's warm start and belief
         :param deterministic: accepted for SB3's API; no effect (see the class docstring)
         :return: ``(actions, state)``
         """
@@ -280,7 +291,8 @@ class MPCPolicy(BasePolicy):
         return super().predict(observation, state, episode_start, deterministic)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> torch.Tensor:
-        """Encode observations ``(B, F, H, W)`` (uint8, not rescaled) and plan the first actions.
+        """Encode observations ``(B, F, H, W)`` (uint8, not rescaled) and plan the first actions
+        (a recurrent model: update each env's belief with them, then plan).
 
         :param observation: batch of observations as a tensor
         :param deterministic: unused here (see :meth:`predict`); sampling planners draw from

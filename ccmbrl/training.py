@@ -40,6 +40,7 @@ __all__ = [
     "evaluate",
     "fit",
     "model_loss",
+    "sequence_windows",
 ]
 
 #: Formats that cannot show images (SB3 raises on them otherwise).
@@ -92,6 +93,26 @@ def _label_rows(grid: np.ndarray, labels: list[str], margin: int = 44) -> np.nda
     return out
 
 
+def sequence_windows(model: WorldModel, dataset: Any) -> torch.Tensor | None:
+    """The training windows of a model that trains on sequences, or ``None`` for transitions.
+
+    :param model: the world model (its ``sequence_length``; ``None`` trains on transitions)
+    :param dataset: the training data (a :class:`~ccmbrl.data.TransitionDataset`)
+    :return: int64 row indices ``(W, sequence_length)`` (:meth:`TransitionDataset.sequences`),
+        or ``None``
+    """
+    length = getattr(model, "sequence_length", None)
+    if length is None:
+        return None
+    if not callable(getattr(dataset, "sequences", None)):
+        raise TypeError(
+            f"{type(model).__name__} trains on sequences (sequence_length={length!r}) but "
+            f"{type(dataset).__name__} has no sequences(length): pass a ccmbrl TransitionDataset "
+            "collected along trajectories (collect(env, n, sampler='rollout'))"
+        )
+    return dataset.sequences(int(length))
+
+
 def fit(
     model: WorldModel,
     dataset: Any,
@@ -126,6 +147,10 @@ def fit(
     every plugin with an ``after_step(model)`` method gets it called (auto-β's dual update).
     Every info item is averaged per epoch, returned, and logged with SB3's logger (``train/*``,
     ``controllability/*``, plus reconstruction and prediction images for a model with a decoder).
+
+    A model with a ``sequence_length`` ``L`` (a recurrent model) gets batches of windows of
+    ``L`` consecutive transitions instead, every field shaped ``(B, L, ...)``: an epoch is one
+    pass over the dataset's windows (:func:`sequence_windows`), ``batch_size`` counts windows.
 
     :param model: the world model (moved to ``device``; left in eval mode)
     :param dataset: a :class:`~ccmbrl.data.TransitionDataset` matching the model
@@ -188,7 +213,8 @@ def fit(
             raise TypeError(f"plugin {p!r} is not callable: a plugin is plugin(model, batch, z)")
     after_step = [p.after_step for p in plugins if callable(getattr(p, "after_step", None))]
     data = dataset_tensors(model, dataset)
-    n = len(data["obs"])
+    windows = sequence_windows(model, dataset)
+    n = len(data["obs"]) if windows is None else len(windows)
     device = torch.device(device)
     model.to(device)
     if init_from is not None:
@@ -249,6 +275,8 @@ def fit(
             perm = torch.randperm(n, generator=gen)
             for start in range(0, n, int(batch_size)):
                 idx = perm[start : start + int(batch_size)]
+                if windows is not None:  # rows (B, L) of B windows
+                    idx = windows[idx]
                 # uint8 gathered per batch; the model converts to float inside (no float copy of N)
                 batch = {k: v[idx].to(device, non_blocking=True) for k, v in data.items()}
                 optimizer.zero_grad(set_to_none=True)
@@ -369,22 +397,27 @@ def evaluate(
     :param plugins: plugins whose info to include (e.g. ``ControllabilityLoss(beta=0)``)
     :param batch_size: evaluation batch size
     :param seed: seeds the model's sampling noise
-    :return: per-sample means of every info item (held-out losses, ``controllability/*``)
+    :return: per-sample means of every info item (held-out losses, ``controllability/*``); per
+        window for a model with a ``sequence_length`` (batches of windows, as in :func:`fit`)
     """
     data = dataset_tensors(model, dataset)
-    n, device = len(data["obs"]), model.device
+    windows = sequence_windows(model, dataset)
+    n = len(data["obs"]) if windows is None else len(windows)
+    device = model.device
     was_training = model.training
     model.eval()
     if seed is not None:
         torch.manual_seed(int(seed))
     sums: dict[str, float] = {}
     for start in range(0, n, int(batch_size)):
-        batch = {k: v[start : start + int(batch_size)].to(device) for k, v in data.items()}
+        rows = slice(start, start + int(batch_size))
+        idx = rows if windows is None else windows[rows]
+        batch = {k: v[idx].to(device) for k, v in data.items()}
         with torch.no_grad():  # torch.func Jacobians still work inside no_grad
             _, info, z = model_loss(model, batch)
             for plugin in plugins:
                 info.update(plugin(model, batch, z)[1])
         for k, v in info.items():
-            sums[k] = sums.get(k, 0.0) + float(v) * len(batch["obs"])
+            sums[k] = sums.get(k, 0.0) + float(v) * len(batch["obs"])  # rows or windows
     model.train(was_training)
     return {k: v / n for k, v in sums.items()}

@@ -27,6 +27,12 @@ from ccmbrl.data.storage import (
 )
 
 
+def _positive(value: Any, name: str, example: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name}={value!r} must be a whole number >= 1, e.g. {example}")
+    return int(value)
+
+
 class TransitionDataset:
     """Transitions ``(obs, action, next_obs)`` with true states, backed by a TensorDict.
 
@@ -150,6 +156,81 @@ class TransitionDataset:
     def __repr__(self) -> str:
         fields = ", ".join(f"{k}={tuple(v.shape)}" for k, v in self._td.items())
         return f"TransitionDataset(n={len(self)}, env_id={self.env_id!r}, {fields})"
+
+    # -- sequences ---------------------------------------------------------------------------
+    def continuity(self, *, stride: int = 1, chunk: int = 4096) -> torch.Tensor:
+        """Whether each transition continues into the one ``stride`` rows later, bool ``(N,)``.
+
+        Row ``t`` continues when ``next_obs[t] == obs[t + stride]`` (every pixel; the data keeps
+        no episode boundaries, and this equality is exact: inside an episode the next
+        transition starts from the very observation this one ended in) and ``terminated[t]`` is
+        false. It breaks at every reset of a trajectory (termination, time-limit truncation),
+        at the replay buffer's wrap-around, and between any two uniformly sampled transitions.
+        The last ``stride`` rows never continue.
+
+        :param stride: rows between consecutive steps of one trajectory: 1, or the number of
+            envs of a VecEnv whose steps were stored interleaved
+        :param chunk: rows compared at a time (bounds the memory used)
+        :return: bool ``(N,)``
+        """
+        stride = _positive(stride, "stride", "stride=1")
+        n = len(self)
+        out = torch.zeros(n, dtype=torch.bool)
+        obs, next_obs = self.obs, self.next_obs
+        for lo in range(0, max(n - stride, 0), int(chunk)):
+            hi = min(n - stride, lo + int(chunk))
+            ended = torch.as_tensor(next_obs[lo:hi])
+            same = ended == torch.as_tensor(obs[lo + stride : hi + stride])
+            out[lo:hi] = same.reshape(hi - lo, -1).all(1)
+        if self.terminated is not None:
+            out &= ~torch.as_tensor(self.terminated).reshape(n).bool()
+        return out
+
+    def sequences(self, length: int, *, stride: int = 1) -> torch.Tensor:
+        """Index windows of ``length`` consecutive transitions of one trajectory, ``(W, length)``.
+
+        Window ``w`` holds the rows ``s, s + stride, …, s + (length - 1) * stride`` of one
+        start ``s``, where each row continues into the next (:meth:`continuity`): so
+        ``next_obs[idx[:, k]] == obs[idx[:, k + 1]]``. Every such start is returned (windows
+        overlap), in row order; ``dataset.td[idx]`` is a TensorDict of batch size ``(W, length)``.
+
+        Data collected along trajectories has windows: ``collect(env, n, sampler="rollout")``
+        and an agent's replay buffer (``MPCAgent.buffer_dataset()``; with ``n_envs`` envs pass
+        ``stride=n_envs``). ``collect``'s default ``sampler="uniform"`` draws every transition
+        from its own random state and has none: it is refused.
+
+        :param length: transitions per window (>= 1)
+        :param stride: rows between consecutive steps (see :meth:`continuity`)
+        :return: int64 row indices ``(W, length)``
+        :raises ValueError: uniformly sampled data, or no window of that length
+        """
+        length = _positive(length, "length", "length=16")
+        stride = _positive(stride, "stride", "stride=1")
+        sampler = self.meta.get("sampler")
+        if sampler == "uniform":
+            raise ValueError(
+                f"this dataset was collected with sampler={sampler!r}: each transition starts "
+                "from its own random state, so it has no sequences of consecutive transitions; "
+                "collect it with collect(env, n, sampler='rollout') or use an agent's replay "
+                "buffer (MPCAgent.buffer_dataset())"
+            )
+        n = len(self)
+        span = (length - 1) * stride
+        starts = torch.arange(max(n - span, 0))
+        ok = torch.ones(len(starts), dtype=torch.bool)
+        if length > 1 and len(starts):
+            cont = self.continuity(stride=stride)
+            for k in range(length - 1):
+                ok &= cont[starts + k * stride]
+        starts = starts[ok]
+        if len(starts) == 0:
+            raise ValueError(
+                f"the dataset ({n} transitions, sampler={sampler!r}) has no window of "
+                f"length={length} consecutive transitions (next_obs[t] == obs[t + {stride}]): "
+                "collect trajectories (collect(env, n, sampler='rollout'), or an agent's replay "
+                "buffer; stride=n_envs for a VecEnv's), or ask for a shorter length"
+            )
+        return starts[:, None] + stride * torch.arange(length)[None, :]
 
     # -- persistence -------------------------------------------------------------------------
     def _header(self) -> dict[str, Any]:

@@ -15,9 +15,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, TypeAlias, TypeVar
 
 import gymnasium as gym
+import numpy as np
 import torch
 from torch import nn
 
@@ -30,6 +31,10 @@ from ccmbrl.models.checkpoint import read_checkpoint, write_checkpoint
 MODELS: dict[str, type[WorldModel]] = {}
 
 _M = TypeVar("_M", bound="type[WorldModel]")
+
+#: What a recurrent model filters over time (:meth:`WorldModel.update`): a tensor whose first
+#: dimension is the batch of envs, or a tuple / dict of such tensors.
+Belief: TypeAlias = "torch.Tensor | tuple[Belief, ...] | Mapping[str, Belief]"
 
 #: The training settings of a model whose ``train_defaults`` leave them out.
 TRAIN_DEFAULTS: dict[str, Any] = {"epochs": 20, "batch_size": 256, "lr": 3e-4}
@@ -136,6 +141,13 @@ class WorldModel(nn.Module):
     Models that plan on the env's own objective also implement :meth:`reward` (and set
     :attr:`has_reward`), and, for envs that terminate, :meth:`continuation`.
 
+    A recurrent model (an RSSM: PlaNet, Dreamer) sets :attr:`is_recurrent` and implements the
+    filter :meth:`init_belief`, :meth:`update` and :meth:`belief_latent`: the MPC controller then
+    keeps one belief per env, resets it at episode starts, updates it with each observation and
+    the action it returned before, and plans from :meth:`belief_latent`. A model that sets
+    :attr:`sequence_length` trains on windows of consecutive transitions (``fit`` passes batches
+    ``(B, L, ...)`` drawn from :meth:`ccmbrl.data.TransitionDataset.sequences`).
+
     :param obs_shape: observation shape: ``(frames, H, W)`` for pixels, ``(d,)`` for states
     :param action_dim: model-side action size ``m``
     :param latent_dim: latent size ``n``
@@ -149,6 +161,15 @@ class WorldModel(nn.Module):
     #: ``epochs``, ``batch_size``, ``lr``, optionally ``refit_epochs``; a model with a recipe of
     #: its own (FrameAE) keeps its further stages' settings here too.
     train_defaults: ClassVar[Mapping[str, Any]] = MappingProxyType({})
+    #: Whether the model filters a belief over time (:meth:`init_belief`, :meth:`update`,
+    #: :meth:`belief_latent`), so a controller must carry it from step to step. ``False``: each
+    #: observation is encoded afresh (:meth:`encode`), as for every stateless model.
+    is_recurrent: bool = False
+    #: ``None``: ``fit`` trains on batches of single transitions. An integer ``L``: on batches
+    #: of windows of ``L`` consecutive transitions, every field shaped ``(B, L, ...)``
+    #: (:meth:`ccmbrl.data.TransitionDataset.sequences`), which only data collected along
+    #: trajectories has (``collect(..., sampler="rollout")``, an agent's replay buffer).
+    sequence_length: int | None = None
 
     def __init__(self, obs_shape: tuple[int, ...], action_dim: int, latent_dim: int) -> None:
         super().__init__()
@@ -241,6 +262,49 @@ class WorldModel(nn.Module):
         :return: probabilities, or ``None`` for a model that never predicts termination
         """
         return None
+
+    # -- the belief filter (recurrent models; stateless defaults) -------------------------------
+    def init_belief(self, batch: int) -> Belief:
+        """The belief of ``batch`` envs before any observation (an episode start).
+
+        Default: zero latents ``(batch, n)`` on the model's device (a stateless model never
+        reads them).
+
+        :param batch: number of envs
+        :return: the belief, first dimension ``batch``
+        """
+        if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 0:
+            raise ValueError(f"batch={batch!r} must be a whole number of envs >= 0, e.g. 1")
+        return torch.zeros(batch, self.latent_dim, device=self.device)
+
+    def update(self, belief: Belief, obs: torch.Tensor, action: torch.Tensor) -> Belief:
+        """The posterior belief after seeing ``obs`` having taken ``action`` from ``belief``.
+
+        ``action`` is the model-space action ``(B, m)`` taken before ``obs`` was observed:
+        zeros at the first step after :meth:`init_belief`. Default (stateless): the encoder
+        mean of ``obs``; the belief and the action are ignored.
+
+        :param belief: the belief before the step (:meth:`init_belief` or an earlier update)
+        :param obs: observations ``(B, *obs_shape)``, uint8 or float in [0, 1]
+        :param action: model-space actions ``(B, m)``
+        :return: the new belief
+        """
+        return self.encode(obs).mean
+
+    def belief_latent(self, belief: Belief) -> torch.Tensor:
+        """The latent ``(B, n)`` the planner starts from, given a belief.
+
+        Default: the belief itself (a deterministic-state model whose belief is its latent).
+
+        :param belief: a belief from :meth:`update`
+        :return: latents ``(B, n)``
+        """
+        if not torch.is_tensor(belief):
+            raise TypeError(
+                f"{type(self).__name__}'s belief is a {type(belief).__name__}, not a latent "
+                "tensor: override belief_latent(belief) to return the (B, n) latent to plan from"
+            )
+        return belief
 
     def prepare(self, data: Mapping[str, torch.Tensor]) -> None:
         """Called by :func:`ccmbrl.training.fit` once before training with the whole dataset

@@ -5,11 +5,16 @@
 Each step it takes a batch of latents (or observations, encoded with the model), lets the
 optimiser minimise the model-env's objective over action sequences in one batched call, and
 returns the first action of each row in the env's action space (receding horizon).
+
+For a recurrent world model (``model.is_recurrent``, an RSSM) the controller also keeps each
+row's belief and the action it last returned: :meth:`MPCController.act` updates the belief with
+the new observation and that action (``model.update``) and plans from
+``model.belief_latent(belief)``; :meth:`MPCController.reset` restarts the rows' beliefs.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, Protocol, runtime_checkable
 
 import gymnasium as gym
@@ -25,6 +30,21 @@ __all__ = ["OBJECTIVES", "MPCController", "Optimizer", "resolve_objective"]
 OBJECTIVES = ("auto", "return", "quadratic")
 
 GoalLatent = torch.Tensor | Callable[[], torch.Tensor] | None
+
+
+def _restart_rows(mask: torch.Tensor, fresh: Any, old: Any) -> Any:
+    """``old`` with the rows in ``mask`` replaced by ``fresh``'s, through tuples and dicts."""
+    if torch.is_tensor(old):
+        rows = mask.to(old.device).reshape(-1, *([1] * (old.dim() - 1)))
+        return torch.where(rows, fresh.to(old.device), old)
+    if isinstance(old, tuple | list):
+        return type(old)(_restart_rows(mask, f, o) for f, o in zip(fresh, old, strict=True))
+    if isinstance(old, Mapping):
+        return {k: _restart_rows(mask, fresh[k], v) for k, v in old.items()}
+    raise TypeError(
+        f"a belief of type {type(old).__name__} cannot be reset per row: make init_belief and "
+        "update return a tensor (first dimension the batch) or a tuple / dict of such tensors"
+    )
 
 
 @runtime_checkable
@@ -99,7 +119,14 @@ class MPCController:
     :param cost_Q: latent weight of the quadratic cost (scalar, diagonal or matrix)
     :param cost_R: model-action weight of the quadratic cost
     :param encoder: ``encoder(obs_batch) -> (B, n)`` latents for :meth:`act`; default the
-        model's encoder mean
+        model's encoder mean (not for a recurrent model, which filters its own belief)
+
+    A recurrent model (``model.is_recurrent``) is filtered, one belief per row: each
+    :meth:`act` sets ``belief = model.update(belief, obs, previous_action)`` (the previous
+    action is the model-space action this controller returned for that row, zeros after a
+    reset) and plans from ``model.belief_latent(belief)``. :meth:`reset` / :meth:`reset_episodes`
+    restart the beliefs of their rows from ``model.init_belief``, as they forget warm starts.
+    A stateless model is encoded afresh at every step, exactly as before.
     """
 
     def __init__(
@@ -120,6 +147,16 @@ class MPCController:
                 "planner, e.g. ccmbrl.planning.make_planner('icem')"
             )
         self.model_env = LatentModelEnv(model, action_space)
+        #: whether a belief is filtered per row (the model's ``is_recurrent``)
+        self.recurrent = bool(getattr(model, "is_recurrent", False))
+        if self.recurrent and encoder is not None:
+            raise TypeError(
+                f"encoder={encoder!r} was given for the recurrent {type(model).__name__}, which "
+                "filters its own belief (model.update): drop encoder="
+            )
+        self._belief: Any = None  # None: every row restarts at the next act
+        self._previous_action: torch.Tensor | None = None
+        self._restart: np.ndarray | None = None  # rows restarting at the next act
         self.optimizer = optimizer
         self.cost_Q, self.cost_R = cost_Q, cost_R
         self.encoder = encoder
@@ -182,13 +219,69 @@ class MPCController:
     def encode(self, obs: Any) -> torch.Tensor:
         """Latents ``(B, n)`` of a batch of observations (the encoder mean, no gradients).
 
+        For a recurrent model: the belief latent after one update from a fresh belief with a
+        zero action (what a row sees at its episode's first step); no row's belief changes.
+
         :param obs: observations ``(B, *obs_shape)`` as the model's encoder takes them
         :return: latents
         """
         with torch.no_grad():
             if self.encoder is not None:
                 return self.encoder(obs)
+            if self.recurrent:
+                rows = len(obs)
+                belief = self.model.update(self.model.init_belief(rows), obs, self._zeros(rows))
+                return self.model.belief_latent(belief)
             return self.model.encode(obs).mean
+
+    # -- the belief (recurrent models) ----------------------------------------------------------
+    @property
+    def belief(self) -> Any:
+        """Each row's belief after the last :meth:`act` (``None`` before the first, or after a
+        full :meth:`reset`); always ``None`` for a stateless model."""
+        return self._belief
+
+    @property
+    def previous_action(self) -> torch.Tensor | None:
+        """Each row's model-space action ``(B, m)`` that the next belief update is given: the
+        one :meth:`act` last returned (zeros for rows reset since); ``None`` when stateless."""
+        return self._previous_action
+
+    def _zeros(self, rows: int) -> torch.Tensor:
+        return torch.zeros(rows, self.model_env.actions.dim, device=self.model_env.device)
+
+    def filter(self, obs: Any) -> torch.Tensor:
+        """Update each row's belief with its new observation; return the latents to plan from.
+
+        The belief of a row that was reset (or of every row, on the first call and whenever the
+        batch size changes) restarts from ``model.init_belief`` with a zero previous action.
+
+        :param obs: observations ``(B, *obs_shape)``
+        :return: latents ``(B, n)``: ``model.belief_latent`` of the updated beliefs
+        """
+        if not self.recurrent:
+            raise TypeError(
+                f"{type(self.model).__name__} is not recurrent (is_recurrent is False): it has no "
+                "belief to filter; use encode(obs)"
+            )
+        model, rows = self.model, len(obs)
+        with torch.no_grad():
+            prev = self._previous_action
+            if self._belief is None or prev is None or len(prev) != rows:
+                self._belief, prev = model.init_belief(rows), self._zeros(rows)
+            elif self._restart is not None and self._restart.any():
+                if len(self._restart) != rows:
+                    raise ValueError(
+                        f"reset(mask) named {len(self._restart)} rows but act got {rows}: pass "
+                        "one mask entry per env of the batch"
+                    )
+                mask = torch.as_tensor(self._restart)
+                self._belief = _restart_rows(mask, model.init_belief(rows), self._belief)
+                prev = prev.masked_fill(mask.to(prev.device)[:, None], 0.0)
+            self._restart = None
+            self._belief = model.update(self._belief, obs, prev)
+            self._previous_action = prev
+            return model.belief_latent(self._belief)
 
     def plan(self, z: Any) -> np.ndarray:
         """One MPC step for a batch: optimise from latents ``z``, return each first action.
@@ -209,19 +302,38 @@ class MPCController:
         return env.from_model(seq[:, 0])
 
     def act(self, obs: Any) -> np.ndarray:
-        """:meth:`plan` from the latents of a batch of observations (:meth:`encode`).
+        """:meth:`plan` from the latents of a batch of observations (:meth:`encode`; for a
+        recurrent model :meth:`filter`, and the returned actions become the rows' previous
+        actions).
 
         :param obs: observations ``(B, *obs_shape)``
         :return: env actions, one per row
         """
-        return self.plan(self.encode(obs))
+        if not self.recurrent:
+            return self.plan(self.encode(obs))
+        actions = self.plan(self.filter(obs))
+        with torch.no_grad():
+            self._previous_action = self.model_env.to_model(actions).reshape(len(actions), -1)
+        return actions
 
     def reset(self, mask: Any = None) -> None:
         """Forget warm starts: every row (and re-seed the optimiser), or the rows in ``mask``.
 
+        A recurrent model's beliefs (and previous actions) of those rows restart too, from
+        ``model.init_belief`` at the next :meth:`act`.
+
         :param mask: boolean per row, or ``None`` for all
         """
         self.optimizer.reset(mask)
+        if not self.recurrent:
+            return
+        if mask is None:
+            self._belief, self._previous_action, self._restart = None, None, None
+            return
+        rows = np.asarray(mask, dtype=bool).reshape(-1)
+        if self._restart is not None and len(self._restart) == len(rows):
+            rows = rows | self._restart
+        self._restart = rows
 
     def reset_episodes(self, episode_start: Any) -> None:
         """Forget the warm start of the rows that start an episode; re-seed when all of them do.
