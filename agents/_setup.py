@@ -13,6 +13,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
@@ -325,16 +326,31 @@ def read_env_facts(agent: Any, need_goal: bool) -> None:
 
 # -- world model, policy and buffer ------------------------------------------------------------
 def check_planner(policy: MPCPolicy, planner: str, action_space: spaces.Space) -> None:
-    """Plan once from the goal latent so an unsupported action space fails here, clearly.
+    """Run the planner once from the goal latent so an unsupported action space fails here,
+    clearly. A sampling planner optimises a constant cost (its search and the action codec are
+    what can fail, and the model's rollout would cost most of a load); a planner that needs the
+    model's derivatives (iLQR) plans on the model.
 
     :param policy: the agent's policy (world model, planner, cost)
     :param planner: the planner's name, for the message
     :param action_space: the env's action space
     """
-    z = policy.goal_latent.unsqueeze(0)
     cost = policy.cost  # outside the try: a bad cost_Q / cost_R is the cost's error
+    controller, optimizer = policy.controller, policy.planner
+    env = controller.model_env
+    z = env.check_latents(policy.goal_latent.unsqueeze(0))
+    optimizer.check_size(1, env.latent_dim, env.actions.dim)
     try:
-        policy.planner.plan(policy.world_model, z, cost, action_space)
+        with torch.no_grad():
+            if getattr(optimizer, "needs_dynamics", False):
+                env.objective = controller.objective
+                problem = env.at(z)
+                seq = optimizer.optimize(problem, env.actions, 1, device=z.device, dynamics=problem)
+            else:
+                seq = optimizer.optimize(
+                    lambda a: a.new_zeros(a.shape[:2]), env.actions, 1, device=z.device
+                )
+            env.from_model(seq[:, 0])
     except (TypeError, ValueError, NotImplementedError) as err:
         raise TypeError(
             f"planner {planner!r} cannot plan for the action space {action_space}: "
