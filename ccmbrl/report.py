@@ -20,12 +20,15 @@ from typing import Any
 import numpy as np
 
 from ccmbrl._atomic import atomic_write_text
-from ccmbrl.stats import bootstrap_paired, improvement_per_row, iqm_ci, iqm_per_row
+from ccmbrl.stats import REPS, bootstrap_paired, improvement_per_row, iqm_ci, iqm_per_row
 
 __all__ = [
     "EPISODE_METRICS",
     "SEED_METRICS",
+    "paired_summary",
+    "paired_table",
     "plot_beta_sweep",
+    "plot_paired",
     "summarize",
     "summary_table",
     "write_csv",
@@ -131,6 +134,138 @@ def summarize(rows: Sequence[dict], metrics: Sequence[str] = ()) -> list[dict]:
         entry["cell_s"] = float(np.mean(times)) if times else math.nan
         out.append(entry)
     return out
+
+
+def _paired_stats(mats: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Vectorised over resamples: mean and IQM change of ``x`` vs ``ref``, P(x better than ref).
+
+    ``x`` and ``ref`` are oriented so that larger is better (a cost is passed negated).
+    """
+    x, ref = mats["x"], mats["ref"]
+    r = x.shape[0]
+    return {
+        "mean_diff": (x - ref).reshape(r, -1).mean(axis=1),
+        "iqm_diff": iqm_per_row(x) - iqm_per_row(ref),
+        "p_improve": improvement_per_row(-x, -ref),
+    }
+
+
+def _seed_mean(mats: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    return {"v": mats["x"].reshape(mats["x"].shape[0], -1).mean(axis=1)}
+
+
+def _verdict(lo: float, hi: float) -> str:
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return "cannot tell"
+    return "helps" if lo > 0 else "hurts" if hi < 0 else "cannot tell"
+
+
+def paired_summary(
+    rows: Sequence[dict],
+    metric: str = "time_in_goal",
+    *,
+    higher_is_better: bool = True,
+    level: float = 0.95,
+    reps: int = REPS,
+    seed: int = 0,
+) -> list[dict]:
+    """Per β, the change of an episode metric against β = 0 of the same seed and start state.
+
+    Only seeds that have both the β and β = 0 (with the same number of start states) are used.
+    Per β > 0: ``mean_diff`` (the mean over episodes of ``x_β − x_0``), ``iqm_diff``
+    (``IQM_β − IQM_0`` over episodes) and ``p_improve`` (the probability that an episode under β
+    is better than its β = 0 twin, ties ½), each with a two-level paired percentile bootstrap
+    interval (seeds, then start states within seeds: :func:`ccmbrl.stats.bootstrap_paired`);
+    ``seed_iqm_diff``: the IQM over seeds of each seed's mean difference, with a bootstrap over
+    seeds; ``seeds_better`` / ``seeds_worse``: the seeds whose mean moved either way;
+    ``verdict``: ``"helps"`` (the interval of ``mean_diff`` lies on the better side of 0),
+    ``"hurts"`` (on the worse side) or ``"cannot tell"``. Per-model metrics
+    (``log_det_W``, ``log_min_eig_W``) get their mean over the same seeds (``<m>``) and the mean
+    paired change (``<m>_diff``) with a bootstrap interval over seeds. Every row, β = 0 included,
+    has ``n`` (seeds), ``episodes`` and ``mean`` (of the metric, with its interval).
+
+    :param rows: result rows with ``beta``, ``seed`` and ``<metric>_per_start`` lists
+    :param metric: an episode metric (e.g. ``"time_in_goal"``, ``"return"``, ``"mpc_cost"``)
+    :param higher_is_better: ``False`` for a cost (then "better" means lower; differences are
+        still reported as ``x_β − x_0``)
+    :param level: confidence level
+    :param reps: bootstrap resamples
+    :param seed: seed of the resampling
+    :return: one dict per β, sorted by β
+    """
+    sign = 1.0 if higher_is_better else -1.0
+    ref_rows = {r["seed"]: r for r in rows if r["beta"] == 0.0}
+    out = []
+    for beta in sorted({r["beta"] for r in rows}):
+        group = sorted((r for r in rows if r["beta"] == beta and r["seed"] in ref_rows),
+                       key=lambda r: r["seed"])  # fmt: skip
+        mine = _episodes(group, metric) if group else None
+        ref = _episodes([ref_rows[r["seed"]] for r in group], metric) if group else None
+        nan3 = (math.nan,) * 3
+        entry: dict[str, Any] = {"beta": beta, "metric": metric, "n": len(group),
+                                 "seeds": [r["seed"] for r in group]}  # fmt: skip
+        if mine is None or ref is None or mine.shape != ref.shape:
+            entry["verdict"] = "cannot tell"
+            out.append(entry)
+            continue
+        entry["episodes"] = int(mine.size)
+        kw = {"level": level, "reps": reps, "seed": seed}
+        m = bootstrap_paired({"x": mine}, _seed_mean, **kw)["v"]
+        entry["mean"], entry["mean_lo"], entry["mean_hi"] = m
+        for key in ("log_det_W", "log_min_eig_W"):
+            vals = np.array([[r.get(key, math.nan)] for r in group], dtype=np.float64)
+            refs = np.array([[ref_rows[r["seed"]].get(key, math.nan)] for r in group])
+            entry[key] = float(np.nanmean(vals)) if np.isfinite(vals).any() else math.nan
+            if beta != 0.0 and np.isfinite(vals - refs).all():
+                d = bootstrap_paired({"x": vals - refs}, _seed_mean, **kw)["v"]
+                entry[f"{key}_diff"], entry[f"{key}_diff_lo"], entry[f"{key}_diff_hi"] = d
+        if beta == 0.0:
+            entry["verdict"] = "reference"
+            out.append(entry)
+            continue
+        stats = bootstrap_paired({"x": sign * mine, "ref": sign * ref}, _paired_stats, **kw)
+        for key in ("mean_diff", "iqm_diff"):
+            est, lo, hi = stats[key]
+            # back to x_β − x_0 (for a cost the better side is negative; the bounds swap)
+            lo, hi = (lo, hi) if sign > 0 else (-hi, -lo)
+            entry[key], entry[f"{key}_lo"], entry[f"{key}_hi"] = sign * est, lo, hi
+        entry["p_improve"], entry["p_improve_lo"], entry["p_improve_hi"] = stats["p_improve"]
+        per_seed = (mine - ref).mean(axis=1)
+        entry["seed_diffs"] = [float(x) for x in per_seed]
+        entry["seed_iqm_diff"], entry["seed_iqm_diff_lo"], entry["seed_iqm_diff_hi"] = (
+            iqm_ci(list(per_seed), level=level, reps=reps, seed=seed) if per_seed.size else nan3
+        )
+        entry["seeds_better"] = int(np.sum(sign * per_seed > 0))
+        entry["seeds_worse"] = int(np.sum(sign * per_seed < 0))
+        entry["verdict"] = _verdict(*stats["mean_diff"][1:])  # oriented: > 0 is better
+        out.append(entry)
+    return out
+
+
+def paired_table(summary: Sequence[dict], metric: str = "") -> str:
+    """:func:`paired_summary` as a Markdown table (values with their 95 % intervals).
+
+    :param summary: output of :func:`paired_summary`
+    :param metric: the metric's name for the headers (default: the summary's)
+    :return: a Markdown table
+    """
+    name = metric or (summary[0].get("metric", "x") if summary else "x")
+    head = ["β", "n", "episodes", f"mean {name}", "mean Δ vs β=0 (paired)", "IQM Δ",
+            "seed-IQM of Δ", "P(better than β=0)", "seeds better / worse", "ln det W",
+            "ln λmin W", "Δ ln λmin W", "verdict"]  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for e in summary:
+        ref = e["beta"] == 0.0
+        dash = "reference" if ref else None
+        sb = "—" if ref else f"{e.get('seeds_better', 0)} / {e.get('seeds_worse', 0)}"
+        cells = [f"{e['beta']:g}", str(e["n"]), str(e.get("episodes", "n/a")),
+                 _cell(e, "mean"), dash or _cell(e, "mean_diff"), dash or _cell(e, "iqm_diff"),
+                 dash or _cell(e, "seed_iqm_diff"), dash or _cell(e, "p_improve", 2), sb,
+                 _fmt(e.get("log_det_W", math.nan)), _fmt(e.get("log_min_eig_W", math.nan)),
+                 dash or _cell(e, "log_min_eig_W_diff"),
+                 "—" if ref else f"**{e.get('verdict', 'cannot tell')}**"]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def _fmt(mean: float, lo: float = math.nan, hi: float = math.nan, digits: int = 3) -> str:
@@ -256,6 +391,61 @@ def plot_beta_sweep(summary: Sequence[dict], path: str | os.PathLike, title: str
     return save_figure(fig, path)
 
 
+def plot_paired(
+    panels: Mapping[str, Sequence[dict]],
+    path: str | os.PathLike,
+    title: str = "",
+    ylabel: str = "Δ time in goal vs β = 0 (paired)",
+) -> Path:
+    """Paired changes against β = 0 with their 95 % intervals, one series per panel entry.
+
+    :param panels: label → output of :func:`paired_summary` (e.g. one per dataset size)
+    :param path: PNG to write (atomically)
+    :param title: figure title
+    :param ylabel: y-axis label
+    :return: the path
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ccmbrl.evaluation.figures import save_figure
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    betas = sorted({e["beta"] for entries in panels.values() for e in entries if e["beta"] > 0})
+    pos = {b: i for i, b in enumerate(betas)}
+    width = 0.6 / max(1, len(panels))
+    for k, (label, entries) in enumerate(panels.items()):
+        es = [e for e in entries if e["beta"] > 0 and math.isfinite(e.get("mean_diff", math.nan))]
+        if not es:
+            continue
+        x = np.array([pos[e["beta"]] for e in es]) + (k - (len(panels) - 1) / 2) * width
+        mid = np.array([e["mean_diff"] for e in es])
+        err = np.clip(
+            np.vstack(
+                [
+                    mid - np.array([e["mean_diff_lo"] for e in es]),
+                    np.array([e["mean_diff_hi"] for e in es]) - mid,
+                ]
+            ),
+            0,
+            None,
+        )
+        n = max(e["n"] for e in es)
+        ax.errorbar(x, mid, yerr=err, fmt="o", capsize=4, label=f"{label} (n = {n} seeds)")
+    ax.axhline(0.0, color="gray", lw=0.8)
+    ax.set_xticks(range(len(betas)))
+    ax.set_xticklabels([f"{b:g}" for b in betas])
+    ax.set_xlabel("β (controllability weight)")
+    ax.set_ylabel(ylabel, fontsize=9)
+    ax.legend(fontsize=8, loc="best")
+    stats = "mean paired difference, 95% two-level bootstrap CI"
+    ax.set_title(f"{title}: {stats}" if title else stats, fontsize=9)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
 # ---------------------------------------------------------------------------------------------
 # The report
 # ---------------------------------------------------------------------------------------------
@@ -302,6 +492,18 @@ def write_report(
         summary_table(summary),
         "",
     ]
+    if any(r["beta"] > 0 for r in rows) and any(r["beta"] == 0.0 for r in rows):
+        for metric in ("time_in_goal", "return"):
+            if not any(f"{metric}_per_start" in r for r in rows):
+                continue
+            lines += [
+                f"Paired against β = 0 ({metric}: x_β − x_0 on the same seed and start state; "
+                "mean and IQM with two-level bootstrap 95% intervals; verdict from the interval "
+                "of the mean):",
+                "",
+                paired_table(paired_summary(rows, metric), metric),
+                "",
+            ]
     if oracle:
         lines += [
             "Reference (StateOracle: true-state latent, same planner and protocol): "

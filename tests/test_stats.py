@@ -71,3 +71,54 @@ def test_one_seed_resamples_start_states_and_pairs_them():
     est, lo, hi = out["p"]
     assert est == 0.75 and 0.0 <= lo < est < hi <= 1.0
     assert probability_of_improvement(cost, ref) == est
+
+
+def _paired_rows(shifts, seeds=6, starts=8, rng_seed=0):
+    rng = np.random.default_rng(rng_seed)
+    rows = []
+    for s in range(seeds):
+        base = rng.uniform(0.0, 0.6, starts)
+        for beta, shift in shifts.items():
+            x = base + shift + rng.normal(0.0, 0.005, starts) * (beta != 0.0)
+            rows.append({"beta": beta, "seed": s, "time_in_goal": float(x.mean()),
+                         "time_in_goal_per_start": list(x), "log_det_W": -20.0 + 1e4 * beta,
+                         "log_min_eig_W": -10.0 + 5e3 * beta})  # fmt: skip
+    return rows
+
+
+def test_paired_summary_gives_verdicts_from_the_paired_interval():
+    from ccmbrl.report import paired_summary, paired_table
+
+    rows = _paired_rows({0.0: 0.0, 1e-4: -0.1, 1e-3: 0.0, 1e-2: 0.1})
+    s = {e["beta"]: e for e in paired_summary(rows, "time_in_goal")}
+    assert s[0.0]["verdict"] == "reference" and s[0.0]["n"] == 6 and s[0.0]["episodes"] == 48
+    hurt, none, helps = s[1e-4], s[1e-3], s[1e-2]
+    assert hurt["verdict"] == "hurts" and hurt["mean_diff_hi"] < 0
+    assert hurt["mean_diff"] == pytest.approx(-0.1, abs=0.01)
+    assert hurt["seeds_worse"] == 6 and hurt["p_improve"] == 0.0
+    assert none["verdict"] == "cannot tell" and none["mean_diff_lo"] < 0 < none["mean_diff_hi"]
+    assert helps["verdict"] == "helps" and helps["p_improve"] == 1.0
+    assert helps["log_min_eig_W_diff"] == pytest.approx(50.0)  # paired per-model change
+    assert len(helps["seed_diffs"]) == 6
+    table = paired_table(list(s.values()), "time in goal")
+    assert "**hurts**" in table and "**helps**" in table and "**cannot tell**" in table
+
+
+def test_paired_summary_of_a_cost_reports_raw_differences_and_lower_is_better():
+    from ccmbrl.report import paired_summary
+
+    rows = _paired_rows({0.0: 0.0, 0.5: -0.1})
+    for r in rows:  # the same numbers read as a cost: lower is better
+        r["mpc_cost_per_start"] = r.pop("time_in_goal_per_start")
+    e = paired_summary(rows, "mpc_cost", higher_is_better=False)[1]
+    assert e["mean_diff"] == pytest.approx(-0.1, abs=0.01) and e["mean_diff_hi"] < 0
+    assert e["verdict"] == "helps" and e["p_improve"] == 1.0 and e["seeds_better"] == 6
+
+
+def test_paired_summary_pairs_only_seeds_that_have_the_reference():
+    from ccmbrl.report import paired_summary
+
+    rows = _paired_rows({0.0: 0.0, 1e-4: -0.1}, seeds=3)
+    rows = [r for r in rows if not (r["beta"] == 0.0 and r["seed"] == 2)]
+    e = paired_summary(rows)[1]
+    assert e["n"] == 2 and e["seeds"] == [0, 1]

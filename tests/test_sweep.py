@@ -293,3 +293,145 @@ def test_settings_compare_as_they_read_back_from_json():
     s = sweep.cell_settings(cfg, "finetune", 0.5, 0)
     assert s == json.loads(json.dumps(s)) and s["planner_kwargs"]["shape"] == [2, 3]
     assert sweep.settings_hash(s) == sweep.settings_hash(dict(reversed(list(s.items()))))
+
+
+# -- the refit protocol (decoupled models: FrameAE) ----------------------------------------------
+def tiny_frameae(**kw):
+    base = dict(
+        n_train=64, n_eval_data=32, epochs_base=1, epochs_finetune=2, batch_size=64,
+        n_starts=1, eval_steps=3, n_pred=2, k_max=3,
+        planner_kwargs={"horizon": 4, "num_samples": 8, "num_elites": 4, "iterations": 1},
+    )  # fmt: skip
+    base.update(kw)
+    return make_config(preset="frameae", **base)
+
+
+@pytest.fixture(scope="module")
+def refit_sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("refit")
+    result = run_sweep(ENV, [0.0, 0.5], seeds=1, out=out, protocol="refit", config=tiny_frameae(),
+                       workers=1, oracle=False, progress_bar=False)  # fmt: skip
+    return out, result
+
+
+def test_frameae_preset_is_the_swingup_benchmark():
+    p = make_config(preset="frameae")
+    assert (p.env_id, p.env_kwargs, p.model) == (ENV, {"dt": 0.1}, "FrameAE")
+    assert (p.planner, p.planner_kwargs["horizon"], p.objective) == ("icem", 20, "return")
+    assert (p.eval_protocol, p.n_starts, p.eval_steps) == ("pendulum-swingup", 10, 50)
+    assert (p.epochs_base, p.epochs_finetune, p.batch_size, p.lr) == (15, 60, 128, 1e-3)
+    assert sweep.PRESET_PROTOCOLS["frameae"] == "refit" and "refit" in sweep.PROTOCOLS
+    assert make_config(ENV, preset="frameae", n_train=3000).n_train == 3000
+    with pytest.raises(ValueError, match="unknown"):
+        make_config(preset="nope")
+    with pytest.raises(ValueError, match="is for ccmbrl/PixelPendulum-v1"):
+        make_config("ccmbrl/PixelCartPole-v1", preset="frameae")
+    with pytest.raises(ValueError, match="objective"):
+        make_config(ENV, objective="latent")
+
+
+def test_a_new_setting_at_its_old_value_keeps_older_caches_valid():
+    s = sweep.cell_settings(tiny_config(), "finetune", 0.5, 0)
+    assert "objective" not in s  # results of sweeps before the setting existed still match
+    assert sweep.cell_settings(tiny_frameae(), "refit", 0.5, 0)["objective"] == "return"
+
+
+def test_refit_trains_one_base_and_refits_only_the_dynamics(refit_sweep):
+    import torch
+
+    from ccmbrl.models import WorldModel
+
+    out, result = refit_sweep
+    models = out / "models" / "seed0"
+    assert (models / "base.pt").exists()
+    base, m0, m5 = (WorldModel.load(models / f"{n}.pt") for n in ("base", "beta0", "beta0.5"))
+    for name, p in base.state_dict().items():
+        if not name.startswith("dynamics."):  # the encoder and decoder are frozen
+            assert torch.equal(p, m0.state_dict()[name]) and torch.equal(p, m5.state_dict()[name])
+    dyn = [n for n in base.state_dict() if n.startswith("dynamics.") and "weight" in n]
+    assert any(not torch.equal(base.state_dict()[n], m0.state_dict()[n]) for n in dyn)
+    assert any(not torch.equal(m0.state_dict()[n], m5.state_dict()[n]) for n in dyn)
+    rows = {r["beta"]: r for r in result["rows"]}
+    assert set(rows) == {0.0, 0.5}
+    for r in rows.values():
+        assert math.isfinite(r["time_in_goal"]) and math.isfinite(r["log_det_W"])
+        assert len(r["time_in_goal_per_start"]) == 1
+    assert sorted(p.name for p in (out / "runs").iterdir()) == [
+        "base_seed0", "beta0.5_seed0", "beta0_seed0"]  # fmt: skip
+    summary = (out / "summary.md").read_text()
+    assert "(refit)" in summary and "Paired against β = 0 (time_in_goal" in summary
+
+
+def test_refit_cells_are_cached_and_resume(refit_sweep, monkeypatch, capsys):
+    out, result = refit_sweep
+    row = json.loads((out / "cells" / "beta0.5_seed0.json").read_text())
+    want = sweep.cell_settings(tiny_frameae(), "refit", 0.5, 0)
+    assert row["settings"] == want and row["settings_hash"] == sweep.settings_hash(want)
+
+    def boom(spec):
+        raise AssertionError("recomputed")
+
+    monkeypatch.setattr(sweep, "run_cell", boom)
+    monkeypatch.setattr(sweep, "run_base", boom)
+    again = run_sweep(ENV, [0.0, 0.5], seeds=1, out=out, protocol="refit", config=tiny_frameae(),
+                      workers=1, oracle=False, progress_bar=False)  # fmt: skip
+    assert again["reused"] == 2 and "2 of 2 cells reused" in capsys.readouterr().out
+    with pytest.raises(CacheMismatchError, match=r"epochs_finetune: 2 → 3"):
+        run_sweep(ENV, [0.0, 0.5], seeds=1, out=out, protocol="refit",
+                  config=tiny_frameae(epochs_finetune=3), workers=1, oracle=False,
+                  progress_bar=False)  # fmt: skip
+
+
+def test_refit_refuses_a_model_without_a_dynamics_stage(tmp_path, monkeypatch):
+    monkeypatch.setattr(sweep, "run_base", lambda spec: pytest.fail("must refuse before work"))
+    with pytest.raises(ValueError, match="'dynamics' stage"):
+        run_sweep(ENV, [0.0, 0.5], seeds=1, out=tmp_path, protocol="refit", config=tiny_config(),
+                  workers=1, oracle=False, progress_bar=False)  # fmt: skip
+    assert not (tmp_path / "cells").exists()
+
+
+def test_refit_progress_counts_base_epochs_and_refit_epochs(tmp_path, monkeypatch):
+    seen = []
+
+    class Bar:
+        def __init__(self, total=None, **kw):
+            seen.append(["total", total])
+
+        def update(self, n=1):
+            seen.append(n)
+
+        def set_postfix_str(self, text):
+            pass
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr("tqdm.auto.tqdm", Bar)
+    run_sweep(ENV, [0.0, 0.5], seeds=1, out=tmp_path, protocol="refit",
+              config=tiny_frameae(epochs_base=2, epochs_finetune=1), workers=1, oracle=False,
+              progress_bar=True, verbose=0)  # fmt: skip
+    total = 2 + 2 * (1 + 1)  # autoencoder epochs, then (refit epochs + evaluation) per cell
+    assert seen[0] == ["total", total] and sum(x for x in seen[1:]) == total
+
+
+def test_return_objective_plans_on_the_reward_head(monkeypatch):
+    import gymnasium as gym
+
+    from ccmbrl import evaluation as ev
+    from ccmbrl.planning import RewardObjective
+
+    seen = {}
+    real = ev.mpc_controller
+
+    def spy(model, env, planner, protocol, **kw):
+        seen["cost"] = kw.get("cost")
+        return real(model, env, planner, protocol, **kw)
+
+    monkeypatch.setattr(ev, "mpc_controller", spy)
+    from ccmbrl.models import FrameAE
+
+    env = gym.make(ENV, dt=0.1)
+    model = FrameAE.for_env(env).eval()
+    res = sweep.control_scores(tiny_frameae(), env, model)
+    env.close()
+    assert isinstance(seen["cost"], RewardObjective) and math.isfinite(res["return"])

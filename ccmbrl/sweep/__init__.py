@@ -6,7 +6,12 @@ k-step prediction error). Two protocols:
 
 - ``"finetune"`` (the paper's): per seed one base model at β = 0, then every β (β = 0 included)
   fine-tuned from it, so the β = 0 row is a fine-tuned model of the same budget as the others;
-- ``"scratch"``: every β trained from initialisation for ``epochs_base + epochs_finetune``.
+- ``"scratch"``: every β trained from initialisation for ``epochs_base + epochs_finetune``;
+- ``"refit"`` (decoupled models, e.g. ``FrameAE``): per seed one base model trained with the
+  model's whole recipe at β = 0 (``epochs_base`` epochs of its first stage, the autoencoder), then
+  every β (β = 0 included) applied only in an ``epochs_finetune``-epoch refit of the latent
+  dynamics on the frozen encoder's codes — the encoder, and so the latent's scale, is the same
+  for every β of a seed (preset: ``make_config(preset="frameae")``).
 
 Every cached result carries the settings that shaped it and their hash: each finished (β, seed)
 cell (``OUT/cells/*.json``, written atomically as soon as it is done), each dataset
@@ -36,9 +41,20 @@ import numpy as np
 
 from ccmbrl.report import summarize, write_json, write_report
 from ccmbrl.sweep.backends import _map
-from ccmbrl.sweep.cells import _dataset, _strip, control_scores, oracle_result, run_base, run_cell
+from ccmbrl.sweep.cells import (
+    _dataset,
+    _strip,
+    check_refit,
+    control_scores,
+    oracle_result,
+    run_base,
+    run_cell,
+)
 from ccmbrl.sweep.config import (
+    NAMED_PRESETS,
+    OBJECTIVES,
     PAPER_BETAS,
+    PRESET_PROTOCOLS,
     PRESETS,
     PROTOCOLS,
     QUICK,
@@ -60,13 +76,17 @@ from ccmbrl.sweep.layout import (
 )
 
 __all__ = [
+    "NAMED_PRESETS",
+    "OBJECTIVES",
     "PAPER_BETAS",
     "PRESETS",
+    "PRESET_PROTOCOLS",
     "PROTOCOLS",
     "QUICK",
     "CacheMismatchError",
     "SweepConfig",
     "cell_settings",
+    "check_refit",
     "control_scores",
     "load_cells",
     "make_config",
@@ -105,7 +125,8 @@ def run_sweep(
     :param env_id: pixel env id (presets in :data:`PRESETS`)
     :param betas: β values (β = 0 is added when missing: it is the reference)
     :param seeds: a number of seeds (``0 … N−1``) or explicit seeds
-    :param protocol: ``"finetune"`` (the paper's) or ``"scratch"``
+    :param protocol: ``"finetune"`` (the paper's), ``"scratch"`` or ``"refit"`` (decoupled
+        models: each β in a refit of the base model's latent dynamics)
     :param out: output folder (results.csv, summary.md, beta_sweep.png, strip.png, runs/, ...)
     :param quick: tiny budget (:data:`QUICK`)
     :param backend: ``"local"`` (process pool) or ``"ray"`` (Ray Tune)
@@ -143,6 +164,8 @@ def run_sweep(
     resolve_threads(threads)  # checks the value before any work
     idle = idle_cores()  # before this run loads the cores itself
     cfg = config or make_config(env_id, quick=quick)
+    if protocol == "refit":
+        check_refit(cfg)
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
 
@@ -176,9 +199,10 @@ def run_sweep(
     for s in seed_list:
         _dataset(cfg, out, s, "train")
         _dataset(cfg, out, s, "eval")
-    need = sorted({s for _, s in todo}) if protocol == "finetune" else []
+    shared_base = protocol in ("finetune", "refit")  # one β = 0 base model per seed
+    need = sorted({s for _, s in todo}) if shared_base else []
     need = [s for s in need if not _model_path(out, s, "base").exists()]
-    cell_epochs = cfg.epochs_finetune if protocol == "finetune" else (
+    cell_epochs = cfg.epochs_finetune if shared_base else (
         cfg.epochs_base + cfg.epochs_finetune
     )  # fmt: skip
     total = len(need) * cfg.epochs_base + len(todo) * (cell_epochs + 1)
@@ -208,7 +232,7 @@ def run_sweep(
         figures["prediction strip"] = strip
     base_s = {}
     for s in seed_list:
-        meta = _read_json(_base_meta(out, s)) if protocol == "finetune" else None
+        meta = _read_json(_base_meta(out, s)) if shared_base else None
         if meta and "train_s" in meta:
             base_s[s] = meta["train_s"]
     wall = time.perf_counter() - t0

@@ -1,7 +1,8 @@
 """The work of one sweep cell, run in a worker process: datasets, training, evaluation.
 
 Top-level functions, so that spawned processes and Ray can import them: :func:`run_base` trains
-the β = 0 base model of a seed, :func:`run_cell` trains and scores one (β, seed) cell. Every
+the β = 0 base model of a seed, :func:`run_cell` trains and scores one (β, seed) cell (for the
+``refit`` protocol: refits the base model's latent dynamics with the β, :func:`_refit`). Every
 closed-loop score, the cells' and the oracle reference's (and ``ccmbrl evaluate``'s), comes from
 :func:`control_scores`.
 """
@@ -34,7 +35,7 @@ from ccmbrl.sweep.layout import (
     settings_hash,
 )
 
-__all__ = ["control_scores", "oracle_result", "run_base", "run_cell"]
+__all__ = ["check_refit", "control_scores", "oracle_result", "run_base", "run_cell"]
 
 #: Where workers report progress (one unit per epoch or evaluation): a callable, set inline by
 #: :func:`_map` or in each pool worker by :func:`_init_worker`.
@@ -126,6 +127,69 @@ def _train(cfg: SweepConfig, out: Path, seed: int, beta: float, epochs: int, ini
     return model, logger, int(updates[-1]) if updates else 0
 
 
+def _dynamics_stage(model: Any):
+    """The model's recipe stage named ``"dynamics"``, or ``None``."""
+    return next((s for s in model.recipe_stages() if s.name == "dynamics"), None)
+
+
+def check_refit(cfg: SweepConfig) -> None:
+    """Refuse, before any work, a ``refit`` sweep of a model without a latent-dynamics stage.
+
+    :param cfg: the sweep config
+    :raises ValueError: the config's model has no recipe stage named ``"dynamics"``
+    """
+    from ccmbrl.models import model_class
+
+    env = _make_env(cfg)
+    try:
+        model = model_class(cfg.model).for_env(env, **cfg.model_kwargs)
+    finally:
+        env.close()
+    if _dynamics_stage(model) is None:
+        names = [s.name for s in model.recipe_stages()]
+        raise ValueError(
+            f"protocol='refit' needs a decoupled model whose recipe has a 'dynamics' stage (e.g. "
+            f"FrameAE); {cfg.model}'s recipe has {names}: use protocol 'finetune' or 'scratch'"
+        )
+
+
+def _refit(cfg: SweepConfig, out: Path, seed: int, beta: float, name: str):
+    """The seed's base model with its latent dynamics refitted for ``cfg.epochs_finetune`` epochs
+    with ``ControllabilityLoss(beta)``, on the frozen encoder's codes (the recipe's ``dynamics``
+    stage: its batch size and learning rate; the refit continues the base model's dynamics, so
+    β = 0 gets the same extra epochs as every other β).
+    """
+    import dataclasses
+
+    import torch
+
+    from ccmbrl.losses import ControllabilityLoss
+    from ccmbrl.models import WorldModel
+    from ccmbrl.recipes import run_stage
+
+    torch.manual_seed(seed)
+    model = WorldModel.load(_model_path(out, seed, "base"))
+    stage = _dynamics_stage(model)
+    if stage is None:
+        raise ValueError(f"{type(model).__name__} has no 'dynamics' recipe stage to refit")
+    # fit_kwargs: the refit's own TensorBoard run and progress ticks
+    stage = dataclasses.replace(stage, epochs=int(cfg.epochs_finetune), fit_kwargs=True)
+    ds = _dataset(cfg, out, seed, "train")
+    logger = _logger(out, name)
+    history = run_stage(
+        model,
+        stage,
+        ds,
+        plugins=[ControllabilityLoss(beta=beta, **cfg.loss_kwargs)],
+        seed=seed,
+        logger=logger,
+        dump_logs=True,
+        callback=lambda *_: _tick(1),
+    )
+    updates = [h["train/n_updates"] for h in history if "train/n_updates" in h]
+    return model, logger, int(updates[-1]) if updates else 0
+
+
 def run_base(spec: dict) -> str:
     """Train (or reuse) the β = 0 base model of one seed; returns its path.
 
@@ -170,6 +234,8 @@ def run_cell(spec: dict) -> dict:
     if protocol == "finetune":
         base = _model_path(out, seed, "base")
         model, logger, step = _train(cfg, out, seed, beta, cfg.epochs_finetune, str(base), name)
+    elif protocol == "refit":
+        model, logger, step = _refit(cfg, out, seed, beta, name)
     else:
         epochs = cfg.epochs_base + cfg.epochs_finetune
         model, logger, step = _train(cfg, out, seed, beta, epochs, None, name)
@@ -224,10 +290,12 @@ def control_scores(
     is ``None``. The sweep's cells, its oracle reference and ``ccmbrl evaluate`` all score here.
 
     The planner is ``make_planner(cfg.planner, horizon=protocol.horizon, seed=seed,
-    **cfg.planner_kwargs)`` (``planner_kwargs`` may set the horizon).
+    **cfg.planner_kwargs)`` (``planner_kwargs`` may set the horizon). Its objective is
+    ``cfg.objective``: the protocol's latent goal cost (``"quadratic"``), or the return predicted by
+    the model's reward head (``"return"``: ``RewardObjective(model)``; the oracle's true reward).
 
     :param cfg: the config (``eval_protocol``, ``planner``, ``planner_kwargs``, ``n_starts``,
-        ``eval_steps``, ``state_Q``, ``state_R``)
+        ``eval_steps``, ``state_Q``, ``state_R``, ``objective``)
     :param env: the pixel env (``cfg.env_id`` made with ``cfg.env_kwargs``)
     :param model: a world model, or ``None`` for the oracle
     :param seed: seed of the start states and the planner
@@ -235,13 +303,16 @@ def control_scores(
     :return: :func:`ccmbrl.evaluation.evaluate_controller`'s dict
     """
     from ccmbrl import evaluation as ev
-    from ccmbrl.planning import make_planner
+    from ccmbrl.planning import RewardObjective, make_planner
 
     protocol = ev.get_protocol(cfg.eval_protocol)
     kwargs = {"horizon": protocol.horizon, "seed": seed, **cfg.planner_kwargs}
     planner = make_planner(cfg.planner, **kwargs)
+    objective = getattr(cfg, "objective", "quadratic")
     if model is None:
-        controller = ev.oracle_controller(env, protocol, planner)
+        controller = ev.oracle_controller(env, protocol, planner, objective=objective)
+    elif objective == "return":
+        controller = ev.mpc_controller(model, env, planner, protocol, cost=RewardObjective(model))
     else:
         controller = ev.mpc_controller(model, env, planner, protocol)
     return ev.evaluate_controller(

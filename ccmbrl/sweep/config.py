@@ -15,8 +15,11 @@ from typing import Any
 from ccmbrl.losses import check_beta
 
 __all__ = [
+    "NAMED_PRESETS",
+    "OBJECTIVES",
     "PAPER_BETAS",
     "PRESETS",
+    "PRESET_PROTOCOLS",
     "PROTOCOLS",
     "QUICK",
     "SweepConfig",
@@ -24,8 +27,16 @@ __all__ = [
     "parse_betas",
 ]
 
-#: Sweep protocols.
-PROTOCOLS = ("finetune", "scratch")
+#: Sweep protocols: ``finetune`` (the paper's: every β fine-tuned from one β = 0 base model per
+#: seed), ``scratch`` (every β trained from initialisation) and ``refit`` (decoupled models such as
+#: ``FrameAE``: the base model trained once per seed with its whole recipe, then every β applied
+#: only in a refit of its latent dynamics on the frozen encoder's codes).
+PROTOCOLS = ("finetune", "scratch", "refit")
+
+#: Planning objectives of the closed-loop scores: ``quadratic`` (the protocol's latent cost
+#: ``|z − z_g|²`` to the goal image's latent) or ``return`` (the env's own objective through the
+#: model's reward head, ``RewardObjective``; the oracle plans on the true reward).
+OBJECTIVES = ("quadratic", "return")
 
 
 #: Paper's pendulum β list.
@@ -42,8 +53,10 @@ class SweepConfig:
     :param model_kwargs: model constructor arguments
     :param n_train: training transitions per seed
     :param n_eval_data: held-out transitions (controllability, linear probe)
-    :param epochs_base: epochs of the β = 0 base model (``finetune``)
-    :param epochs_finetune: epochs of each fine-tuned model
+    :param epochs_base: epochs of the β = 0 base model (``finetune``; ``refit``: of its first
+        recipe stage, the autoencoder, whose dynamics stage keeps the recipe's epochs)
+    :param epochs_finetune: epochs of each fine-tuned model (``refit``: of each cell's dynamics
+        refit)
     :param batch_size: minibatch size
     :param lr: Adam learning rate
     :param loss_kwargs: further ``ControllabilityLoss`` arguments
@@ -56,6 +69,7 @@ class SweepConfig:
     :param state_R: original-space action weight
     :param k_max: longest open-loop prediction
     :param n_pred: trajectories for the prediction error
+    :param objective: the planner's objective, one of :data:`OBJECTIVES`
     """
 
     env_id: str
@@ -78,6 +92,7 @@ class SweepConfig:
     state_R: float = 0.01
     k_max: int = 20
     n_pred: int = 32
+    objective: str = "quadratic"
 
 
 #: Full-budget presets. Pendulum: the paper's dt = 0.1 (``env_kwargs``), planning horizon 10
@@ -107,6 +122,36 @@ PRESETS: dict[str, SweepConfig] = {
 }
 
 
+#: Named presets (:func:`make_config`'s ``preset=``), beside the per-env defaults above, with the
+#: sweep protocol each is meant for (:data:`PRESET_PROTOCOLS`).
+#:
+#: ``frameae``: the pixel model that swings the pendulum up (docs/results.md) on the PCC swing-up
+#: at the paper's dt = 0.1: ``FrameAE`` with the task's latent layout and its recipe (15
+#: autoencoder epochs at batch 128, lr 1e-3, then 60 epochs of latent dynamics), every β applied in
+#: a 60-epoch refit of the latent dynamics (``refit``); iCEM at the task's horizon of 20 steps
+#: (2 s) on the return objective, 10 starts × 50 steps, as ``benchmarks/bench_control.py``.
+NAMED_PRESETS: dict[str, SweepConfig] = {
+    "frameae": SweepConfig(
+        "ccmbrl/PixelPendulum-v1",
+        env_kwargs={"dt": 0.1},
+        model="FrameAE",
+        epochs_base=15,
+        epochs_finetune=60,
+        batch_size=128,
+        lr=1e-3,
+        planner="icem",
+        planner_kwargs={"horizon": 20},
+        eval_protocol="pendulum-swingup",
+        n_starts=10,
+        eval_steps=50,
+        objective="return",
+    ),
+}
+
+#: The sweep protocol each named preset is meant for.
+PRESET_PROTOCOLS: dict[str, str] = {"frameae": "refit"}
+
+
 #: Overrides of ``--quick`` (a 2-β, 1-seed sweep in a few minutes) and of ``ccmbrl demo``.
 QUICK = {
     "n_train": 3_000,
@@ -119,22 +164,41 @@ QUICK = {
 }
 
 
-def make_config(env_id: str, *, quick: bool = False, **overrides: Any) -> SweepConfig:
+def make_config(
+    env_id: str | None = None, *, quick: bool = False, preset: str | None = None, **overrides: Any
+) -> SweepConfig:
     """The preset of ``env_id`` (or a generic config), with ``--quick`` and explicit overrides.
 
-    :param env_id: pixel env id
+    :param env_id: pixel env id (may be left out with ``preset``; given, it must be the preset's)
     :param quick: apply :data:`QUICK`
+    :param preset: a named preset (:data:`NAMED_PRESETS`, e.g. ``"frameae"``) instead of the
+        env's default one
     :param overrides: any :class:`SweepConfig` field (``None`` values are ignored)
     :return: the config
     """
-    cfg = PRESETS.get(env_id) or SweepConfig(env_id)
+    if preset is not None:
+        if preset not in NAMED_PRESETS:
+            raise ValueError(f"preset={preset!r} is unknown: choose one of {sorted(NAMED_PRESETS)}")
+        cfg = NAMED_PRESETS[preset]
+        if env_id is not None and env_id != cfg.env_id:
+            raise ValueError(
+                f"preset {preset!r} is for {cfg.env_id}, not {env_id}: leave the env out or "
+                "pass its own"
+            )
+    elif env_id is None:
+        raise ValueError("make_config needs an env id or a preset name")
+    else:
+        cfg = PRESETS.get(env_id) or SweepConfig(env_id)
     fields = {f.name for f in dataclasses.fields(SweepConfig)}
     bad = sorted(set(overrides) - fields)
     if bad:
         raise ValueError(f"unknown sweep settings {bad}: valid ones are {sorted(fields)}")
     changes = dict(QUICK) if quick else {}
     changes.update({k: v for k, v in overrides.items() if v is not None})
-    return dataclasses.replace(cfg, **changes)
+    cfg = dataclasses.replace(cfg, **changes)
+    if cfg.objective not in OBJECTIVES:
+        raise ValueError(f"objective={cfg.objective!r} is unknown: choose one of {OBJECTIVES}")
+    return cfg
 
 
 def parse_betas(text: str | Sequence[float]) -> list[float]:

@@ -6,7 +6,9 @@ Folder layout (owned by :mod:`ccmbrl.sweep`; :mod:`ccmbrl.report` never reads it
     OUT/config.json            the run's settings and their hash
     OUT/cells/beta<β>_seed<s>.json   one result row, with its settings and wall times
     OUT/data/{train,eval}_seed<s>/   datasets (+ .settings.json beside them)
-    OUT/models/seed<s>/base.pt, beta<β>.pt   models (+ base.json: the base model's settings)
+    OUT/models/seed<s>/base.pt, beta<β>.pt   models (+ base.json: the base model's settings;
+                               ``finetune`` and ``refit`` share the base: both train it at β = 0
+                               with the model's recipe)
     OUT/runs/<name>/           TensorBoard runs (SB3 logger; train/* and eval/* on one step axis)
     OUT/oracle.json            the StateOracle reference, with its settings
 """
@@ -47,6 +49,18 @@ def _jsonable(settings: dict[str, Any]) -> dict[str, Any]:
     return json.loads(json.dumps(settings, default=str))
 
 
+#: Settings added to :class:`SweepConfig` after caches were written, with the value every older
+#: result was computed with: at that value they are left out of the recorded settings, so the
+#: results of older sweeps stay valid (a setting that differs from it is recorded and compared).
+_LATER_DEFAULTS: dict[str, Any] = {"objective": "quadratic"}
+
+
+def _config_dict(cfg: SweepConfig) -> dict[str, Any]:
+    """The config's fields, less those of :data:`_LATER_DEFAULTS` at their old value."""
+    d = dataclasses.asdict(cfg)
+    return {k: v for k, v in d.items() if not (k in _LATER_DEFAULTS and v == _LATER_DEFAULTS[k])}
+
+
 def settings_hash(settings: dict[str, Any]) -> str:
     """A short, stable hash of JSON-able settings (key order does not matter).
 
@@ -62,7 +76,7 @@ def cell_settings(cfg: SweepConfig, protocol: str, beta: float, seed: int) -> di
     β, the seed and the ccmbrl version.
 
     :param cfg: the sweep config
-    :param protocol: ``"finetune"`` or ``"scratch"``
+    :param protocol: ``"finetune"``, ``"scratch"`` or ``"refit"``
     :param beta: the cell's β
     :param seed: the cell's seed
     :return: JSON-able settings
@@ -71,7 +85,7 @@ def cell_settings(cfg: SweepConfig, protocol: str, beta: float, seed: int) -> di
         {
             "ccmbrl": _version(),
             "protocol": protocol,
-            **dataclasses.asdict(cfg),
+            **_config_dict(cfg),
             "beta": float(beta),
             "seed": int(seed),
         }
@@ -103,9 +117,10 @@ def _base_settings(cfg: SweepConfig, seed: int) -> dict[str, Any]:
 
 def _oracle_settings(cfg: SweepConfig, seed: int) -> dict[str, Any]:
     keys = ("env_id", "env_kwargs", "planner", "planner_kwargs", "eval_protocol", "n_starts",
-            "eval_steps", "state_Q", "state_R")  # fmt: skip
+            "eval_steps", "state_Q", "state_R", "objective")  # fmt: skip
+    config = _config_dict(cfg)
     return _jsonable(
-        {"ccmbrl": _version(), **{k: getattr(cfg, k) for k in keys}, "seed": int(seed)}
+        {"ccmbrl": _version(), **{k: config[k] for k in keys if k in config}, "seed": int(seed)}
     )
 
 
@@ -195,7 +210,7 @@ def _cached(cfg: SweepConfig, out: Path, protocol: str, cells, seeds, oracle: bo
                 wanted = _data_settings(cfg, s, split)
                 found.append(_Cached("dataset", f"{split}_seed{s}", [path, meta], stored, wanted))
         base = _model_path(out, s, "base")
-        if protocol == "finetune" and base.exists():
+        if protocol in ("finetune", "refit") and base.exists():
             stored = (_read_json(_base_meta(out, s)) or {}).get("settings")
             found.append(_Cached("base model", f"seed{s}", [base, _base_meta(out, s),
                                  _run_dir(out, f"base_seed{s}")], stored,
