@@ -181,7 +181,7 @@ def test_version(capsys):
                    "--seed SEED", "seed of data", "ln λmin W", "(default: log_det)"]),
         ("evaluate", ["(default: the sweep preset's, with its settings)", "seed of the start"]),
         ("collect", ["{uniform,rollout}", "(default: uniform)", "(default: 15000)"]),
-        ("sweep", ["{finetune,scratch}", "(default: finetune)", "--fresh", "{local,ray}"]),
+        ("sweep", ["{finetune,refit,scratch}", "--preset", "--fresh", "{local,ray}"]),
         ("demo", ["--threads N|auto", "(default: auto)", "(default: demo_out)"]),
     ],
 )  # fmt: skip

@@ -261,9 +261,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """``ccmbrl sweep``: the β sweep, resumable, with its report."""
-    from ccmbrl.sweep import make_config
+    from ccmbrl.sweep import PRESET_PROTOCOLS, make_config
 
+    preset = getattr(args, "preset", None)
+    if args.env is None:
+        args.env = DEMO_ENV if preset is None else make_config(preset=preset).env_id
     env_id = check_env_id(args.env)
+    if args.protocol is None:
+        args.protocol = PRESET_PROTOCOLS.get(preset, "finetune")
     betas = _betas(args.betas)
     if args.seeds < 1:
         raise CLIError(f"--seeds {args.seeds} must be at least 1")
@@ -282,7 +287,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         overrides["env_kwargs"] = parse_env_kwargs(args.env_kwarg, env_id)
     if args.model_kwarg:
         overrides["model_kwargs"] = parse_env_kwargs(args.model_kwarg, env_id)
-    cfg = make_config(env_id, quick=args.quick, **overrides)
+    try:
+        cfg = make_config(env_id, quick=args.quick, preset=preset, **overrides)
+    except ValueError as err:
+        raise CLIError(str(err)) from None
     return _sweep(
         args,
         env_id,

@@ -83,6 +83,22 @@ MODEL_NAMES = _Names(_model_names)
 PLANNER_NAMES = _Names(_planner_names)
 
 
+def _sweep_presets() -> list[str]:
+    from ccmbrl.sweep import NAMED_PRESETS
+
+    return list(NAMED_PRESETS)
+
+
+def _sweep_protocols() -> list[str]:
+    from ccmbrl.sweep import PROTOCOLS
+
+    return list(PROTOCOLS)
+
+
+SWEEP_PRESETS = _Names(_sweep_presets)
+SWEEP_PROTOCOLS = _Names(_sweep_protocols)
+
+
 #: Start-state samplers of ``collect`` (:func:`ccmbrl.data.collect`).
 SAMPLERS = ("uniform", "rollout")
 
@@ -234,17 +250,32 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--seed", type=int, default=0, help="seed of the start states and planner")
 
     sp = add("sweep", cmd_sweep, "β sweep: train and evaluate one model per (β, seed); resumable")
-    env_args(sp)
+    sp.add_argument("--env", default=None, help="pixel env id (default: the preset's, else "
+                    f"{DEMO_ENV})")  # fmt: skip
+    sp.add_argument(
+        "--env-kwarg",
+        action="append",
+        metavar="KEY=VALUE",
+        help="gym.make argument, repeatable (default: the sweep preset, e.g. dt=0.1)",
+    )
+    sp.add_argument(
+        "--preset",
+        default=None,
+        choices=SWEEP_PRESETS,
+        help="a named sweep preset instead of the env's default one (frameae: FrameAE on the "
+        "pixel pendulum, the regulariser in its latent-dynamics refit, planned on the return)",
+    )
     sp.add_argument(
         "--betas", default="0,0.0005,0.005,0.05,0.5,0.7,0.9,1,5", help="comma-separated β list"
     )
     sp.add_argument("--seeds", type=int, default=3, help="number of seeds")
     sp.add_argument(
         "--protocol",
-        default="finetune",
-        choices=["finetune", "scratch"],
-        help="finetune every β from one β = 0 base model per seed (the paper's), or train each "
-        "from scratch",
+        default=None,
+        choices=SWEEP_PROTOCOLS,
+        help="finetune every β from one β = 0 base model per seed (the paper's), train each "
+        "from scratch, or refit only the latent dynamics of one base per seed (decoupled models "
+        "such as FrameAE); default: the preset's, else finetune",
     )
     sp.add_argument("--out", required=True, help="output folder (rerun to resume)")
     sp.add_argument("--quick", action="store_true", help="tiny budget, for trying it out")

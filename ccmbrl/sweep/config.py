@@ -12,8 +12,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from ccmbrl.losses import check_beta
-
 __all__ = [
     "NAMED_PRESETS",
     "OBJECTIVES",
@@ -216,6 +214,8 @@ def parse_betas(text: str | Sequence[float]) -> list[float]:
             raise ValueError(
                 f"β value {item!r} is not a number: pass a comma-separated list like 0,0.05,0.5"
             ) from None
+        from ccmbrl.losses import check_beta  # the one β check (imports torch: here, not above)
+
         betas.append(check_beta(b))
     if not betas:
         raise ValueError("the β list is empty: pass e.g. --betas 0,0.5")
