@@ -343,7 +343,7 @@ def check_planner(policy: MPCPolicy, planner: str, action_space: spaces.Space) -
     try:
         with torch.no_grad():
             if getattr(optimizer, "needs_dynamics", False):
-                env.objective = controller.objective
+                env.objective = cost
                 problem = env.at(z)
                 seq = optimizer.optimize(problem, env.actions, 1, device=z.device, dynamics=problem)
             else:
