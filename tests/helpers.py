@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -12,6 +13,29 @@ from ccmbrl.data import TransitionDataset
 
 #: The action space of the tiny datasets: the pendulum's torque.
 BOX = gym.spaces.Box(-2.0, 2.0, (1,), np.float32)
+
+
+def tiny_agent_zip(path: Path, **kwargs: Any) -> Path:
+    """Save a tiny E2C pixel-pendulum agent (16-step episodes, a 2-step CEM) to ``path``.
+
+    :param path: the zip to write
+    :param kwargs: further ``MPCAgent`` arguments (e.g. ``beta=0.5``)
+    :return: ``path``
+    """
+    from ccmbrl.agents import MPCAgent
+
+    agent = MPCAgent(
+        "E2C",
+        gym.make("ccmbrl/PixelPendulum-v1", max_episode_steps=16),
+        planner="cem",
+        horizon=2,
+        planner_kwargs=dict(num_samples=8, num_elites=2, iterations=1),
+        seed=0,
+        device="cpu",
+        **kwargs,
+    )
+    agent.save(path)
+    return path
 
 
 def tiny_dataset(

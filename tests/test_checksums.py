@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from helpers import tiny_dataset
+from helpers import tiny_agent_zip, tiny_dataset
 from stable_baselines3.common import save_util
 
 import ccmbrl  # noqa: F401
@@ -106,18 +106,7 @@ def test_world_model_load_errors_name_the_file_and_problem(tmp_path):
 
 @pytest.fixture(scope="module")
 def agent_zip(tmp_path_factory) -> Path:
-    agent = MPCAgent(
-        "E2C",
-        gym.make("ccmbrl/PixelPendulum-v1", max_episode_steps=16),
-        planner="cem",
-        horizon=2,
-        planner_kwargs=dict(num_samples=8, num_elites=2, iterations=1),
-        seed=0,
-        device="cpu",
-    )
-    path = tmp_path_factory.mktemp("agent") / "mpc.zip"
-    agent.save(path)
-    return path
+    return tiny_agent_zip(tmp_path_factory.mktemp("agent") / "mpc.zip")
 
 
 def test_agent_zip_bad_crc_is_reported_as_damage(agent_zip, tmp_path):

@@ -188,7 +188,8 @@ def test_eval_is_logged_on_the_runs_update_axis(finetune_sweep):
     assert evals == [max(updates)]  # the evaluation sits after the run's last update
 
 
-def test_progress_counts_epochs_and_evaluations(tmp_path, monkeypatch):
+def _record_progress(monkeypatch) -> list:
+    """Replace tqdm by a bar that records its total and every update; returns the record."""
     seen = []
 
     class Bar:
@@ -205,6 +206,11 @@ def test_progress_counts_epochs_and_evaluations(tmp_path, monkeypatch):
             pass
 
     monkeypatch.setattr("tqdm.auto.tqdm", Bar)
+    return seen
+
+
+def test_progress_counts_epochs_and_evaluations(tmp_path, monkeypatch):
+    seen = _record_progress(monkeypatch)
     cfg = tiny_config(epochs_base=2, epochs_finetune=1)
     run_sweep(ENV, [0.0, 0.5], seeds=1, out=tmp_path, config=cfg, workers=1, oracle=False,
               progress_bar=True, verbose=0)  # fmt: skip
@@ -391,22 +397,7 @@ def test_refit_refuses_a_model_without_a_dynamics_stage(tmp_path, monkeypatch):
 
 
 def test_refit_progress_counts_base_epochs_and_refit_epochs(tmp_path, monkeypatch):
-    seen = []
-
-    class Bar:
-        def __init__(self, total=None, **kw):
-            seen.append(["total", total])
-
-        def update(self, n=1):
-            seen.append(n)
-
-        def set_postfix_str(self, text):
-            pass
-
-        def close(self):
-            pass
-
-    monkeypatch.setattr("tqdm.auto.tqdm", Bar)
+    seen = _record_progress(monkeypatch)
     run_sweep(ENV, [0.0, 0.5], seeds=1, out=tmp_path, protocol="refit",
               config=tiny_frameae(epochs_base=2, epochs_finetune=1), workers=1, oracle=False,
               progress_bar=True, verbose=0)  # fmt: skip

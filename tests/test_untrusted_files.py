@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from helpers import tiny_dataset
+from helpers import tiny_agent_zip, tiny_dataset
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import CheckpointCallback
 from stable_baselines3.common.save_util import load_from_zip_file
@@ -134,20 +134,7 @@ def test_world_model_load_refuses_pickled_objects_without_advising_weights_only_
 # -- agents ----------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def agent_zip(tmp_path_factory) -> Path:
-    env = gym.make("ccmbrl/PixelPendulum-v1", max_episode_steps=16)
-    agent = MPCAgent(
-        "E2C",
-        env,
-        beta=0.5,
-        planner="cem",
-        horizon=2,
-        planner_kwargs=dict(num_samples=8, num_elites=2, iterations=1),
-        seed=0,
-        device="cpu",
-    )
-    path = tmp_path_factory.mktemp("agent") / "mpc.zip"
-    agent.save(path)
-    return path
+    return tiny_agent_zip(tmp_path_factory.mktemp("agent") / "mpc.zip", beta=0.5)
 
 
 def _rewrite_data(src: Path, dst: Path, edit) -> None:
