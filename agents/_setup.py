@@ -26,7 +26,6 @@ from ccmbrl.models import MODELS, default_model_name
 from ccmbrl.models.base import WorldModel
 from ccmbrl.planning.horizon import DEFAULT_HORIZON, check_horizon, resolve_horizon
 from ccmbrl.planning.objectives import check_cost_weight
-from ccmbrl.recipes import recipe
 from ccmbrl.tasks import TASKS
 from ccmbrl.training import check_dataset_env
 
@@ -395,12 +394,12 @@ def setup_model(agent: Any) -> None:
     if agent.base_env_id is None and agent.env is not None:
         read_env_facts(agent, need_goal=False)
     model = build_world_model(agent)
-    # unset training arguments follow the model's recipe (ccmbrl.recipes)
-    defaults = recipe(model)
+    # unset training arguments follow the first stage of the model's recipe (recipe_stages)
+    first = model.recipe_stages()[0]
     if agent.learning_rate is None:
-        agent.learning_rate = defaults["lr"]
-    agent.n_epochs = defaults["epochs"] if agent.n_epochs is None else agent.n_epochs
-    agent.batch_size = defaults["batch_size"] if agent.batch_size is None else agent.batch_size
+        agent.learning_rate = first.lr
+    agent.n_epochs = first.epochs if agent.n_epochs is None else agent.n_epochs
+    agent.batch_size = first.batch_size if agent.batch_size is None else agent.batch_size
     agent._setup_lr_schedule()
     need_goal = agent.objective == "quadratic" or (
         agent.objective == "auto" and not model.has_reward
