@@ -5,7 +5,8 @@ A model declares its recipe as ordered :class:`~ccmbrl.models.base.Stage` s
 (:meth:`WorldModel.recipe_stages <ccmbrl.models.WorldModel.recipe_stages>`, from its
 ``train_defaults``): one ``"model"`` stage for most models, ``"model"`` then ``"dynamics"`` for
 a decoupled model (:class:`~ccmbrl.models.FrameAE`: the autoencoder, then the latent dynamics on
-its frozen codes, with the loss plugins applied there). :func:`train_model` runs them in order.
+its frozen codes, with the loss plugins applied there). :func:`train_model` runs them in order;
+:func:`fit_dynamics` is that second stage, so the models themselves never import the trainer.
 """
 
 from __future__ import annotations
@@ -14,10 +15,15 @@ from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
 
+import gymnasium as gym
+import numpy as np
+import torch
+
 from ccmbrl import training
+from ccmbrl.data import TransitionDataset
 from ccmbrl.models.base import TRAIN_DEFAULTS, Stage, WorldModel
 
-__all__ = ["Stage", "recipe", "run_stage", "train_model"]
+__all__ = ["Stage", "fit_dynamics", "recipe", "run_stage", "train_model"]
 
 #: Used for models that declare no ``train_defaults`` (the same dict as
 #: :data:`ccmbrl.models.base.TRAIN_DEFAULTS`).
@@ -99,6 +105,72 @@ def run_stage(
             "recipe_stages()"
         )
     return run(dataset, **kwargs)
+
+
+def fit_dynamics(
+    model: WorldModel,
+    dataset: Any,
+    *,
+    epochs: int = 30,
+    batch_size: int = 256,
+    lr: float = 1e-3,
+    plugins: Sequence[Any] = (),
+    seed: int | None = None,
+    **fit_kwargs: Any,
+) -> list[dict[str, float]]:
+    """Fit a decoupled model's inner latent dynamics on its frozen encoder's codes (FrameAE's
+    ``"dynamics"`` stage, :meth:`FrameAE.fit_dynamics <ccmbrl.models.FrameAE.fit_dynamics>`).
+
+    The whole dataset is encoded once (``model.latent_transitions``); then
+    :func:`ccmbrl.training.fit` trains ``model.dynamics`` (a world model on the latents) on those
+    transitions, with the loss plugins (e.g. ``ControllabilityLoss``) applied to it as to any
+    model.
+
+    :param model: a model with an inner ``dynamics`` world model and
+        ``latent_transitions(tensors) -> tensors``
+    :param dataset: a ``TransitionDataset`` of the model's env
+    :param epochs: epochs of the inner fit
+    :param batch_size: its batch size
+    :param lr: its learning rate
+    :param plugins: loss plugins for the inner fit
+    :param seed: seed of the inner fit
+    :param fit_kwargs: further :func:`~ccmbrl.training.fit` arguments
+    :return: the inner fit's history
+    """
+    inner = getattr(model, "dynamics", None)
+    if not isinstance(inner, WorldModel) or not callable(
+        getattr(model, "latent_transitions", None)
+    ):
+        raise TypeError(
+            f"{type(model).__name__} is not a decoupled model: fit_dynamics needs an inner "
+            "world model model.dynamics and model.latent_transitions(tensors); train the model "
+            "with train_model(model, dataset) instead"
+        )
+    model.eval()
+    latents = model.latent_transitions(training.dataset_tensors(model, dataset))
+    box = gym.spaces.Box(-np.inf, np.inf, (model.latent_dim,), np.float32)
+    latent_ds = TransitionDataset.from_tensors(
+        obs=latents["obs"],
+        next_obs=latents["next_obs"],
+        action=torch.as_tensor(dataset.action),  # env actions: fit converts them once
+        reward=latents.get("reward"),
+        terminated=latents.get("terminated"),
+        observation_space=box,
+        action_space=dataset.action_space,
+    )
+    history = training.fit(
+        inner,
+        latent_ds,
+        epochs=epochs,
+        batch_size=batch_size,
+        lr=lr,
+        plugins=plugins,
+        seed=seed,
+        log_images=False,
+        **fit_kwargs,
+    )
+    model.eval()
+    return history
 
 
 def train_model(

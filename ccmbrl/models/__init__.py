@@ -1,5 +1,6 @@
 """World models: the :class:`WorldModel` interface, :class:`E2C`, :class:`AE`, :class:`MLP`
-(state observations) and the registry."""
+(state observations), :class:`FrameAE` (the default pixel model, built from the parts in
+:mod:`ccmbrl.models.frame_parts`) and the registry."""
 
 from ccmbrl.models.ae import AE
 from ccmbrl.models.base import (

@@ -1,0 +1,256 @@
+"""FrameAE built from parts: each option one part, the saved format kept, the task's layout."""
+
+import ast
+import itertools
+import math
+import types
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from ccmbrl.models import MLP, FrameAE, WorldModel
+from ccmbrl.models.frame_ae import frame_layout
+from ccmbrl.models.frame_parts import (
+    AngleVelocity,
+    CirclePosition,
+    DifferenceVelocity,
+    FlatPosition,
+    FramePixels,
+    GaussianBlur,
+    SpatialSoftmaxEncoder,
+)
+
+SHAPE = (2, 16, 16)
+
+#: The state-dict keys FrameAE wrote before it was built from parts (keypoint encoder, blur on):
+#: a file with exactly these must still load.
+LEGACY_KEYS = {
+    "blur_taps", "mean_frame",
+    "decoder.0.bias", "decoder.0.weight", "decoder.2.bias", "decoder.2.weight",
+    "decoder.4.bias", "decoder.4.weight",
+    "dynamics.delta_mean", "dynamics.delta_std", "dynamics.obs_mean", "dynamics.obs_std",
+    "dynamics.reward_mean", "dynamics.reward_std",
+    "dynamics.dynamics.0.bias", "dynamics.dynamics.0.weight", "dynamics.dynamics.2.bias",
+    "dynamics.dynamics.2.weight", "dynamics.dynamics.4.bias", "dynamics.dynamics.4.weight",
+    "dynamics.reward_head.0.bias", "dynamics.reward_head.0.weight",
+    "dynamics.reward_head.2.bias", "dynamics.reward_head.2.weight",
+    "dynamics.reward_head.4.bias", "dynamics.reward_head.4.weight",
+    "encoder.conv.0.bias", "encoder.conv.0.weight", "encoder.conv.2.bias",
+    "encoder.conv.2.weight", "encoder.grid", "encoder.head.bias", "encoder.head.weight",
+    "encoder.log_temperature",
+}  # fmt: skip
+
+#: Today's per-env layouts (what Task.pixel_model_kwargs held) and each env's configuration.
+BUILT_IN = {
+    "Pendulum-v1": (("angle",), {"position_dim": 2, "circle": True, "velocity": "angle"}),
+    "CartPole-v1": (("linear", "angle"), {"position_dim": 4, "circle": False}),
+    "Acrobot-v1": (("angle", "angle"), {"position_dim": 4, "circle": False}),
+    "MountainCar-v0": (("linear",), {"position_dim": 1, "circle": False}),
+    "MountainCarContinuous-v0": (("linear",), {"position_dim": 1, "circle": False}),
+}
+
+OPTIONS = [
+    dict(position_dim=p, circle=c, velocity=v, encoder=e, downsample=d, blur=b)
+    for (p, c, v), e, (d, b) in itertools.product(
+        [(4, False, "difference"), (1, False, "difference"), (2, True, "difference"),
+         (2, True, "angle")],
+        ["keypoints", "mlp"],
+        [(2, 1.5), (1, 0.0)],
+    )
+]  # fmt: skip
+
+
+def _obs(n=6, seed=0):
+    return torch.randint(
+        0, 256, (n, *SHAPE), dtype=torch.uint8, generator=torch.Generator().manual_seed(seed)
+    )
+
+
+def _tiny(seed=0, **options):
+    torch.manual_seed(seed)
+    model = FrameAE(SHAPE, 1, hidden=8, dynamics_kwargs={"hidden": 8}, **options)
+    model.prepare({"obs": _obs(32, seed=1)})  # a mean frame that is not the 0.5 default
+    return model.eval()
+
+
+def _outputs(model):
+    obs = _obs()
+    z = model.encode(obs).mean
+    a = torch.full((len(obs), 1), 0.3)
+    zn = model.transition(z, a)
+    return [z, model.decode(z), zn, model.reward(z, a, zn)]
+
+
+def _assert_same(model, other):
+    for x, y in zip(_outputs(model), _outputs(other)):
+        assert torch.equal(x, y)
+
+
+# -- the saved format -----------------------------------------------------------------------------
+@pytest.mark.parametrize("options", OPTIONS, ids=lambda o: "-".join(map(str, o.values())))
+def test_save_and_load_give_identical_outputs(options, tmp_path):
+    model = _tiny(**options)
+    loaded = WorldModel.load(model.save(tmp_path / "m"))
+    assert loaded.config() == model.config()
+    _assert_same(model, loaded)
+
+
+def test_a_file_in_the_format_before_the_parts_still_loads(tmp_path, monkeypatch):
+    model = _tiny(position_dim=2, circle=True, velocity="angle")
+    # the taps as the old FrameAE computed and saved them
+    radius = max(1, math.ceil(3 * model.blur))
+    taps = torch.exp(-0.5 * (torch.arange(-radius, radius + 1) / model.blur) ** 2)
+    legacy = {**model.state_dict(), "blur_taps": taps / taps.sum()}
+    assert set(legacy) == LEGACY_KEYS
+    monkeypatch.setattr(model, "state_dict", lambda: legacy)  # write exactly the old keys
+    path = model.save(tmp_path / "old")
+    monkeypatch.undo()
+    loaded = WorldModel.load(path)
+    torch.testing.assert_close(loaded.pixels.blur.taps, legacy["blur_taps"], rtol=0, atol=0)
+    _assert_same(model, loaded)
+    # the old keys load inside a larger module too (an agent's policy holds the model)
+    holder = torch.nn.Module()
+    holder.world_model = _tiny(seed=3, position_dim=2, circle=True, velocity="angle")
+    holder.load_state_dict({f"world_model.{k}": v for k, v in legacy.items()})
+    _assert_same(model, holder.world_model.eval())
+
+
+def test_the_blur_taps_are_not_saved():
+    assert "blur_taps" not in _tiny().state_dict()
+    assert not any("taps" in key for key in _tiny().state_dict())
+
+
+# -- options → parts ----------------------------------------------------------------------------
+def test_each_option_selects_one_part():
+    model = _tiny(position_dim=2, circle=True, velocity="angle", encoder="mlp", blur=0.0)
+    assert isinstance(model.position_code, CirclePosition)
+    assert isinstance(model.velocity_code, AngleVelocity) and model.latent_dim == 3
+    assert isinstance(model.encoder, torch.nn.Sequential)  # the MLP encoder
+    assert isinstance(model.pixels.blur, torch.nn.Identity)
+    assert isinstance(model.dynamics, MLP)
+    model = _tiny()  # the defaults: a flat 4-D code, its difference, keypoints, blur
+    assert isinstance(model.position_code, FlatPosition)
+    assert isinstance(model.velocity_code, DifferenceVelocity) and model.latent_dim == 8
+    assert isinstance(model.encoder, SpatialSoftmaxEncoder)
+    assert isinstance(model.pixels.blur, GaussianBlur)
+    assert model.pixels.frame_shape == (8, 8)
+
+
+@pytest.mark.parametrize("velocity", [DifferenceVelocity, AngleVelocity])
+def test_a_velocity_coding_recovers_the_earlier_code(velocity):
+    angles = torch.tensor([[0.3, 0.5], [2.9, -3.0], [-1.0, -1.2]])  # the last wraps past π
+    e = torch.stack([angles.cos(), angles.sin()], -1)  # (3, 2 frames, 2)
+    code = velocity(2, 4.0)
+    z = code(e[:, 0], e[:, 1])
+    assert z.shape == (3, 2 + code.size)
+    e_now, vel = code.split(z)
+    torch.testing.assert_close(e_now, e[:, 1])
+    torch.testing.assert_close(code.earlier(e_now, vel, 1), e[:, 0], atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(code.earlier(e_now, vel, 0), e[:, 1])
+
+
+def test_angle_velocity_is_the_signed_turn():
+    e = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]])  # a quarter turn anticlockwise
+    z = AngleVelocity(2, 2.0)(e[:, 0], e[:, 1])
+    torch.testing.assert_close(z[0, 2], torch.tensor(2.0 * math.pi / 2))
+
+
+def test_position_codes():
+    e = torch.tensor([[3.0, 4.0], [0.0, -2.0]])
+    torch.testing.assert_close(CirclePosition(2)(e), torch.tensor([[0.6, 0.8], [0.0, -1.0]]))
+    assert FlatPosition(2)(e) is e
+
+
+def test_frame_pixels_pool_blur_and_restore():
+    pixels = FramePixels((16, 12), downsample=4, blur=1.0)
+    frames = torch.full((3, 2, 16, 12), 255, dtype=torch.uint8)
+    x = pixels(frames)
+    assert x.shape == (3, 2, 12) and pixels.frame_shape == (4, 3)
+    torch.testing.assert_close(x, torch.ones_like(x))  # a white frame stays white
+    restored = pixels.restore(torch.rand(3, 2, 4, 3))
+    assert restored.shape == (3, 2, 16, 12)
+    plain = FramePixels((4, 4), downsample=1, blur=0.0)
+    frames = torch.rand(5, 4, 4)
+    torch.testing.assert_close(plain(frames), frames.flatten(-2), rtol=0, atol=0)
+
+
+# -- errors -----------------------------------------------------------------------------------
+def test_part_errors_name_the_value_and_the_fix():
+    with pytest.raises(ValueError, match="encoder='conv' is unknown: use 'keypoints' or 'mlp'"):
+        FrameAE(SHAPE, 1, encoder="conv")
+    with pytest.raises(ValueError, match="downsample=3 must be a positive integer dividing"):
+        FrameAE(SHAPE, 1, downsample=3)
+    with pytest.raises(ValueError, match="blur=-1.0 must be >= 0"):
+        FrameAE(SHAPE, 1, blur=-1.0)
+    with pytest.raises(ValueError, match="velocity_scale=0.0 must be > 0"):
+        FrameAE(SHAPE, 1, velocity_scale=0.0)
+    with pytest.raises(ValueError, match="position_dim=0 must be a positive integer"):
+        FrameAE(SHAPE, 1, position_dim=0)
+    with pytest.raises(ValueError, match="sigma=0.0 must be > 0"):
+        GaussianBlur(0.0)
+
+
+def test_fit_dynamics_refuses_a_model_without_inner_dynamics():
+    from ccmbrl.recipes import fit_dynamics
+
+    with pytest.raises(TypeError, match="MLP is not a decoupled model"):
+        fit_dynamics(MLP((3,), 1), None)
+
+
+def test_frame_ae_imports_neither_the_trainer_nor_the_tasks():
+    root = Path(__file__).resolve().parents[1] / "ccmbrl" / "models"
+    for name in ("frame_ae.py", "frame_parts.py"):
+        tree = ast.parse((root / name).read_text(encoding="utf-8"))
+        imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+        imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        assert not {m for m in imported if m and m.startswith(("ccmbrl.training", "ccmbrl.tasks"))}
+
+
+# -- the task's layout ----------------------------------------------------------------------------
+def test_frame_layout_follows_the_configuration():
+    assert frame_layout(("angle",)) == {"position_dim": 2, "circle": True, "velocity": "angle"}
+    assert frame_layout(("linear",)) == {"position_dim": 1, "circle": False}
+    for flat in [(), ("linear", "angle"), ("angle", "angle"), ("linear", "linear")]:
+        assert frame_layout(flat) == {"position_dim": 4, "circle": False}
+    with pytest.raises(ValueError, match="configuration=\\('angular',\\) holds 'angular'"):
+        frame_layout(("angular",))
+
+
+@pytest.mark.parametrize("base_id", sorted(BUILT_IN))
+def test_task_defaults_of_each_built_in_env_are_todays(base_id):
+    from ccmbrl.tasks import TASKS
+
+    configuration, layout = BUILT_IN[base_id]
+    task = TASKS[base_id]
+    expected = {**layout, "dynamics_kwargs": {"termination": bool(task.terminates)}}
+    assert FrameAE.task_defaults(task) == expected  # before and after Task.configuration lands
+    from_configuration = types.SimpleNamespace(
+        configuration=configuration, pixel_model_kwargs={}, terminates=task.terminates
+    )
+    assert FrameAE.task_defaults(from_configuration) == expected
+    if getattr(task, "configuration", ()):
+        assert tuple(task.configuration) == configuration
+
+
+def test_a_tasks_own_pixel_model_kwargs_win_over_its_configuration():
+    chosen = {"position_dim": 3, "circle": False}
+    task = types.SimpleNamespace(
+        configuration=("angle",), pixel_model_kwargs=chosen, terminates=False
+    )
+    assert FrameAE.task_defaults(task) == {**chosen, "dynamics_kwargs": {"termination": False}}
+    unknown = types.SimpleNamespace(terminates=True)  # a task from before either field
+    assert FrameAE.task_defaults(unknown)["position_dim"] == 4
+    assert FrameAE.task_defaults(None) == {}
+
+
+def test_for_env_builds_the_pendulum_on_the_circle():
+    import ccmbrl  # noqa: F401  (registers the env ids)
+
+    env = gym.make("ccmbrl/PixelPendulum-v1")
+    model = FrameAE.for_env(env, hidden=8, dynamics_kwargs={"hidden": 8})
+    assert isinstance(model.velocity_code, AngleVelocity) and model.latent_dim == 3
+    z = model.encode(np.zeros((1, *env.observation_space.shape), np.uint8)).mean
+    torch.testing.assert_close(z[0, :2].norm(), torch.tensor(1.0))
