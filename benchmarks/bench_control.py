@@ -3,7 +3,8 @@
 Every row is driven by the same planner (``MPCAgent``'s default, ``icem`` at the task's default
 horizon) on the same objective (the env's own return: the oracle's true reward, the learned
 models' reward heads), through the same closed-loop runner (``ccmbrl.evaluation.evaluate_control``)
-on the same start states:
+on the same start states; each row is an experiment spec run with the steps of
+:mod:`ccmbrl.experiment` (``make_dataset``, ``build_model``, ``train``, ``score``):
 
 - pendulum swing-up (PCC starts |θ| ∈ [0.9π, 0.95π] from upright at rest, both signs; goal
   |θ| ≤ π/6; dt = 0.1, 50 steps = 5 s), each row also as a fraction of the *physical limit*,
@@ -42,20 +43,16 @@ import json
 import statistics
 import time
 
-import gymnasium as gym
 import numpy as np
 import torch
 from _common import write_result
 
 import ccmbrl
-from ccmbrl import evaluation as ev
-from ccmbrl.data import TransitionDataset, collect
+from ccmbrl import experiment as xp
 from ccmbrl.envs import base_env_id
-from ccmbrl.evaluation.protocols import state_features
-from ccmbrl.models import E2C, MLP, FrameAE
+from ccmbrl.models import MLP, FrameAE
 from ccmbrl.oracle import swingup_limit
-from ccmbrl.planning import RewardObjective, StateOracle, make_planner
-from ccmbrl.recipes import train_model
+from ccmbrl.planning import resolve_horizon
 from ccmbrl.tasks import get_task
 
 DEFAULT_PLANNER = "icem"  # MPCAgent's default
@@ -76,70 +73,51 @@ EPISODE_ENVS = {
 }
 
 
-def evaluate_row(name, model, env, protocol, steps, n_starts, *, latent_fn=None, cost=None):
-    task = get_task(protocol.base_id)
-    horizon = task.default_horizon(task.env_dt(env))
-    planner = make_planner(DEFAULT_PLANNER, horizon=horizon, seed=0)
-    t = time.perf_counter()
-    if isinstance(model, StateOracle):  # built where every entry point builds it
-        ctrl = ev.oracle_controller(env, protocol, planner, objective="return", oracle=model)
-        res = ev.evaluate_controller(ctrl, env, protocol, steps=steps, n_starts=n_starts)
-    else:
-        cost = RewardObjective(model) if cost is None else cost
-        res = ev.evaluate_control(model, env, planner, protocol, latent_fn=latent_fn, cost=cost,
-                                  steps=steps, n_starts=n_starts)  # fmt: skip
-    res["ms_per_step"] = 1000 * (time.perf_counter() - t) / (steps * n_starts)
-    res["horizon"] = horizon
-    return res
+def base_spec(env_id, protocol, n_data, steps, n_starts, args, *, dt=None, horizon=None):
+    """The spec every row of one table shares: the env, the data, the planner and the protocol
+    (planner and start states at seed 0, the data and models at ``--seed``)."""
+    return xp.ExperimentSpec(
+        env=xp.EnvSpec(env_id, {"dt": dt} if dt else {}),
+        data=xp.DataSpec(n=n_data),
+        planner=xp.PlannerSpec(DEFAULT_PLANNER, horizon=horizon, seed=0),
+        protocol=xp.ProtocolSpec(protocol, n_starts=n_starts, steps=steps, seed=0),
+        seeds=[args.seed],
+    )
+
+
+def learned_row(spec, env, ds, **model):
+    """Build, train and score one model of the table on its dataset; returns its score row."""
+    spec = spec.replace(model=model)
+    m = xp.build_model(spec, env)
+    train_s = 0.0
+    if spec.model.name not in (xp.ORACLE, xp.RANDOM):  # nothing to train (nor to import for it)
+        t = time.perf_counter()
+        xp.train(spec, m, xp.model_dataset(spec, ds, env))
+        train_s = time.perf_counter() - t
+    if m is not None:
+        m.eval()
+    row = xp.score(spec, m, env)
+    row.update(train_s=train_s, ms_per_step=row["ms_per_action"])
+    return row, m
 
 
 def run_task(env_id, protocol_name, dt, n_data, steps, n_starts, args):
-    env = gym.make(env_id, **({"dt": dt} if dt else {}))
-    protocol = ev.get_protocol(protocol_name)
-    oracle = StateOracle(env=env)
+    spec = base_spec(env_id, protocol_name, n_data, steps, n_starts, args, dt=dt)
+    env = xp.make_env(spec)
     rows = {}
-    rows["StateOracle"] = evaluate_row("oracle", oracle, env, protocol, steps, n_starts)
-    rows["StateOracle"]["train_s"] = 0.0
-    ds = collect(env, n_data, seed=args.seed)
-
-    torch.manual_seed(args.seed)
-    mlp = MLP.for_spaces(
-        gym.spaces.Box(-np.inf, np.inf, (oracle.latent_dim,)), env.action_space,
-        **MLP.task_defaults(get_task(env)),
-    )  # fmt: skip
-    t = time.perf_counter()
-    train_model(mlp, oracle.state_dataset(ds), seed=args.seed, epochs=5 if args.quick else None)
-    mlp.eval()
-    rows["MLP (state)"] = evaluate_row(
-        "mlp", mlp, env, protocol, steps, n_starts, latent_fn=ev.oracle_latent_fn(oracle)
-    )
-    rows["MLP (state)"]["train_s"] = time.perf_counter() - t
-
-    torch.manual_seed(args.seed)
-    fae = FrameAE.for_env(env, **FrameAE.task_defaults(get_task(env)))
-    t = time.perf_counter()
-    quick = dict(epochs=1, dynamics_epochs=2) if args.quick else {}
-    train_model(fae, ds, seed=args.seed, **quick)
-    fae.eval()
-    train_s = time.perf_counter() - t
-    rows["FrameAE (pixels)"] = evaluate_row("frame_ae", fae, env, protocol, steps, n_starts)
-    rows["FrameAE (pixels)"]["train_s"] = train_s
-
-    if not args.no_e2c:
-        torch.manual_seed(args.seed)
-        e2c = E2C.for_env(env)
-        t = time.perf_counter()
-        train_model(e2c, ds, seed=args.seed, epochs=1 if args.quick else None)
-        e2c.eval()
-        train_s = time.perf_counter() - t
-        goal = ev.goal_latent(env, get_task(env).goal(), ev.encoder_latent_fn(e2c))
-        from ccmbrl.planning import QuadraticCost
-
-        cost = QuadraticCost(goal, Q=protocol.q, R=protocol.r)
-        rows["E2C (pixels, quadratic)"] = evaluate_row(
-            "e2c", e2c, env, protocol, steps, n_starts, cost=cost
-        )
-        rows["E2C (pixels, quadratic)"]["train_s"] = train_s
+    rows["StateOracle"], oracle = learned_row(spec, env, None, name=xp.ORACLE)
+    ds = xp.make_dataset(spec, env)
+    quick = args.quick
+    rows["MLP (state)"], _ = learned_row(spec, env, ds, name="MLP", observation="state",
+                                         epochs=5 if quick else None)  # fmt: skip
+    rows["FrameAE (pixels)"], _ = learned_row(spec, env, ds, name="FrameAE",
+                                              epochs=1 if quick else None,
+                                              dynamics_epochs=2 if quick else None)  # fmt: skip
+    if not args.no_e2c:  # the paper's model on the paper's latent quadratic cost
+        e2c = spec.replace(protocol={"objective": "quadratic"})
+        rows["E2C (pixels, quadratic)"], _ = learned_row(e2c, env, ds, name="E2C",
+                                                         epochs=1 if quick else None)  # fmt: skip
+    protocol = xp.resolve_protocol(spec, env)
     env.close()
     return rows, oracle, protocol
 
@@ -220,72 +198,36 @@ def cartpole_table(args, n_data, steps, n_starts, out):
 # ---------------------------------------------------------------------------------------------
 # Episode-return tables (issue 17): envs without a protocol, from Gymnasium's own starts
 # ---------------------------------------------------------------------------------------------
-def gym_episodes(controller, env, n_episodes, seed, max_steps=None):
-    """Episode returns of a controller from Gymnasium's own starts.
-
-    Episode ``i`` starts at ``env.reset(seed=seed + i)`` (the controller is reset with the same
-    seed) and runs until the env terminates or truncates (its time limit), or ``max_steps``.
-
-    :return: mean and sd of the return, per-episode returns and lengths, ms per action
-    """
-    returns, lengths, t = [], [], time.perf_counter()
-    for i in range(n_episodes):
-        controller.reset(seed + i)
-        obs, info = env.reset(seed=seed + i)
-        ret, steps, done = 0.0, 0, False
-        while not done:
-            obs, reward, terminated, truncated, info = env.step(controller.act(obs, info))
-            ret, steps = ret + float(reward), steps + 1
-            done = terminated or truncated or (max_steps is not None and steps >= max_steps)
-        returns.append(ret)
-        lengths.append(steps)
-    elapsed = time.perf_counter() - t
-    print(f"    {type(controller).__name__}: returns {[round(r, 1) for r in returns]}, "
-          f"{elapsed:.0f} s", flush=True)  # fmt: skip
-    return dict(ret=float(np.mean(returns)), ret_std=float(np.std(returns)), returns=returns,
-                lengths=lengths, ms_per_step=1000 * elapsed / max(sum(lengths), 1),
-                eval_s=elapsed)  # fmt: skip
-
-
-def state_dataset(ds, base_id):
-    """The same transitions with Gymnasium's state observation (angles as cos/sin, as
-    Acrobot-v1 observes them; MountainCar's (x, v) as is) instead of the frames."""
-    obs = state_features(np.asarray(ds.state), base_id)
-    nxt = state_features(np.asarray(ds.next_state), base_id)
-    return TransitionDataset.from_tensors(
-        obs=torch.as_tensor(obs, dtype=torch.float32),
-        next_obs=torch.as_tensor(nxt, dtype=torch.float32),
-        action=ds.action, reward=ds.reward, terminated=ds.terminated,
-        observation_space=gym.spaces.Box(-np.inf, np.inf, (obs.shape[-1],), np.float32),
-        action_space=ds.action_space,
-        meta={**dict(getattr(ds, "meta", None) or {}), "observation": "state"},
-    )  # fmt: skip
-
-
-def state_latent_fn(base_id):
-    """``(obs, info) -> (1, d)``: the state observation of ``info["state"]``."""
-
-    def latent(obs, info):
-        z = state_features(np.asarray(info["state"], dtype=np.float64)[None], base_id)
-        return torch.as_tensor(z, dtype=torch.float32)
-
-    return latent
+def episode_row(label, spec, env, ds, **model):
+    """One row of an episode-return table, with the per-episode returns printed."""
+    row, m = learned_row(spec, env, ds, **model)
+    row["ret"], row["ret_std"], row["returns"] = (
+        row["return"],
+        row["return_std"],
+        row["return_per_start"],
+    )
+    print(f"    {label}: returns {[round(r, 1) for r in row['returns']]}, "
+          f"{row['eval_s']:.0f} s", flush=True)  # fmt: skip
+    return row, m
 
 
 def run_episode_task(key, args):
     """Random / state MLP / FrameAE on one env's own episode return; the gain fraction."""
-    env = gym.make(EPISODE_ENVS[key])
-    base, task = base_env_id(env), get_task(env)
-    horizon = args.horizon or task.default_horizon(task.env_dt(env))
     n_data = 1_000 if args.quick else args.transitions
     n_ep = 1 if args.quick else args.episodes
     max_steps = 30 if args.quick else None
-
-    def planner():
-        return make_planner(DEFAULT_PLANNER, horizon=horizon, seed=0)
+    spec = base_spec(EPISODE_ENVS[key], xp.EPISODES, n_data, max_steps, n_ep, args,
+                     horizon=args.horizon)  # fmt: skip
+    # Gymnasium's own starts of the episodes are seeded with --seed, as the random actions
+    spec = spec.replace(protocol={"seed": None},
+                        data={"held_out": 400 if args.quick else 2_000,
+                              "held_out_seed": args.seed + 10_000})  # fmt: skip
+    env = xp.make_env(spec)
+    base, task = base_env_id(env), get_task(env)
+    horizon = resolve_horizon(env, args.horizon)
 
     t = time.perf_counter()
-    ds = collect(env, n_data, seed=args.seed)  # uniform states: covers MountainCar's flag
+    ds = xp.make_dataset(spec, env)  # uniform states: covers MountainCar's flag
     collect_s = time.perf_counter() - t
     term = float(torch.as_tensor(ds.terminated).float().mean())
     data_facts = dict(transitions=n_data, collect_s=collect_s, terminated_frac=term,
@@ -294,57 +236,25 @@ def run_episode_task(key, args):
           f"(terminal {data_facts['terminated_frac']:.1%}), {n_ep} episodes from Gymnasium's "
           f"starts, {DEFAULT_PLANNER} H = {horizon}", flush=True)  # fmt: skip
     rows = {}
-    rows["random actions"] = gym_episodes(
-        ev.RandomController(env.action_space, seed=args.seed), env, n_ep, args.seed, max_steps
-    )
-    rows["random actions"]["train_s"] = 0.0
+    rows["random actions"], _ = episode_row("random actions", spec, env, None, name=xp.RANDOM)
     probe, probe_lin = {}, {}
-    if "state" in args.rows:
-        rows["MLP (state)"] = state_row(ds, env, base, task, planner, n_ep, max_steps, args)
-    if "pixel" in args.rows:
-        rows["FrameAE (pixels)"], probe, probe_lin = pixel_row(
-            ds, env, task, planner, n_ep, max_steps, args
-        )
+    quick = dict(epochs=1, dynamics_epochs=2) if args.quick else {}
+    if "state" in args.rows:  # on Gymnasium's state observation; the task's known reward if any
+        rows["MLP (state)"], _ = episode_row("MLP (state)", spec, env, ds, name="MLP",
+                                             observation="features",
+                                             epochs=5 if args.quick else None)  # fmt: skip
+        rows["MLP (state)"]["model_kwargs"] = MLP.task_defaults(task)
+    if "pixel" in args.rows:  # the task's defaults, --frame-ae-kwargs over them
+        rows["FrameAE (pixels)"], fae = episode_row("FrameAE (pixels)", spec, env, ds,
+                                                    name="FrameAE", kwargs=args.frame_ae_kwargs,
+                                                    **quick)  # fmt: skip
+        rows["FrameAE (pixels)"]["model_kwargs"] = {**FrameAE.task_defaults(task),
+                                                    **args.frame_ae_kwargs}  # fmt: skip
+        # does the latent hold the state? held-out probe on fresh uniform frames
+        r2 = xp.probe(fae, xp.make_dataset(spec, env, split="held_out"))
+        probe, probe_lin = r2["quadratic"], r2["linear"]
     env.close()
     return episode_table(key, base, horizon, n_ep, data_facts, rows, probe, probe_lin)
-
-
-def state_row(ds, env, base, task, planner, n_ep, max_steps, args):
-    """The MLP learned on the true state, planned on its predicted (or the known) return."""
-    torch.manual_seed(args.seed)
-    sds = state_dataset(ds, base)
-    mlp_kwargs = MLP.task_defaults(task)
-    mlp = MLP.for_spaces(sds.observation_space, env.action_space, **mlp_kwargs)
-    t = time.perf_counter()
-    train_model(mlp, sds, seed=args.seed, epochs=5 if args.quick else None)
-    mlp.eval()
-    train_s = time.perf_counter() - t
-    ctrl = ev.LatentMPC(mlp, planner(), RewardObjective(mlp), env.action_space,
-                        latent_fn=state_latent_fn(base))  # fmt: skip
-    row = gym_episodes(ctrl, env, n_ep, args.seed, max_steps)
-    row.update(train_s=train_s, model_kwargs=mlp_kwargs)
-    return row
-
-
-def pixel_row(ds, env, task, planner, n_ep, max_steps, args):
-    """FrameAE (the task's defaults, ``--frame-ae-kwargs`` over them) and its latent probe."""
-    torch.manual_seed(args.seed)
-    fae_kwargs = {**FrameAE.task_defaults(task), **args.frame_ae_kwargs}
-    fae = FrameAE.for_env(env, **fae_kwargs)
-    t = time.perf_counter()
-    quick = dict(epochs=1, dynamics_epochs=2) if args.quick else {}
-    train_model(fae, ds, seed=args.seed, **quick)
-    fae.eval()
-    train_s = time.perf_counter() - t
-    ctrl = ev.LatentMPC(fae, planner(), RewardObjective(fae), env.action_space)
-    row = gym_episodes(ctrl, env, n_ep, args.seed, max_steps)
-    row.update(train_s=train_s, model_kwargs=fae_kwargs)
-    # does the latent hold the state? held-out probe on fresh uniform frames
-    probe_ds = collect(env, 400 if args.quick else 2_000, seed=args.seed + 10_000)
-    probe = {k.removeprefix("probe/r2_"): v for k, v in ev.probe_r2(fae, probe_ds).items()}
-    probe_lin = {k.removeprefix("probe/r2_"): v
-                 for k, v in ev.probe_r2(fae, probe_ds, quadratic=False).items()}  # fmt: skip
-    return row, probe, probe_lin
 
 
 def episode_table(key, base, horizon, n_ep, data_facts, rows, probe, probe_lin):

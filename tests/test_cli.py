@@ -9,7 +9,7 @@ import pytest
 
 from ccmbrl import cli
 
-SUBCOMMANDS = ["demo", "collect", "train", "evaluate", "sweep", "compare"]
+SUBCOMMANDS = ["demo", "run", "collect", "train", "evaluate", "sweep", "compare"]
 
 
 def run(capsys, *argv):
@@ -47,6 +47,8 @@ def test_subcommand_help(capsys, name):
         (["sweep", "--env", "ccmbrl/PixelPendulum-v1", "--out", "{file}/sub"], "cannot write"),
         (["demo", "--out", "{file}/sub"], "cannot write"),
         (["collect", "--env", "Nope-v0", "--out", "{tmp}/d"], "unknown env id"),
+        (["demo", "--env", "ccmbrl/PixelCartPol-v1", "--out", "{tmp}"], "unknown env id"),
+        (["run", "{tmp}/missing.json"], "no spec file"),
         (["train", "--env", "ccmbrl/PixelPendulum-v1", "--data", "{tmp}/missing", "--out",
           "{tmp}/m.pt"], "does not exist"),
         (["evaluate", "--env", "ccmbrl/PixelPendulum-v1", "--model", "{tmp}/none.pt"],
@@ -242,3 +244,40 @@ def test_demo_hands_its_flags_to_run_demo(capsys, tmp_path, monkeypatch):
     cfg = seen["cfg"]
     assert (cfg.seed, cfg.beta) == (3, 0.5) and cfg.n_train == demo.DemoConfig.quick().n_train
     assert seen["out"] == tmp_path / "d" and seen["progress_bar"] is False
+
+
+def test_demo_runs_on_the_pixel_cartpole(capsys, tmp_path):
+    # the env's own protocol (cartpole) and horizon; the oracle row as the reference
+    code, out, err = run(capsys, "demo", "--env", "ccmbrl/PixelCartPole-v1", "--quick",
+                         "--out", str(tmp_path), "-q")  # fmt: skip
+    assert code == 0, err
+    payload = json.loads((tmp_path / "results.json").read_text())
+    assert payload["protocol"] == "cartpole" and payload["config"]["dt"] is None
+    assert payload["horizon"] == 50  # CartPole's 1 s look-ahead at tau = 0.02
+    rows = [r["model"] for r in payload["results"]]
+    assert rows[0] == "StateOracle (true dynamics)" and len(rows) == 4
+    assert all(len(r["time_in_goal_per_start"]) == 2 for r in payload["results"])
+    assert "of StateOracle" in (tmp_path / "summary.md").read_text()
+
+
+def test_run_writes_the_result_of_a_spec(capsys, tmp_path):
+    from ccmbrl.experiment import EnvSpec, ExperimentSpec, ModelSpec, ProtocolSpec
+
+    spec = ExperimentSpec(env=EnvSpec("ccmbrl/PixelAcrobot-v1"), model=ModelSpec("random"),
+                          protocol=ProtocolSpec(n_starts=2, steps=4), seeds=[0, 1])  # fmt: skip
+    path = spec.save(tmp_path / "spec.json")
+    code, out, err = run(capsys, "run", str(path), "-q")
+    assert code == 0, err
+    result = json.loads((tmp_path / "spec.result.json").read_text())
+    assert ExperimentSpec.from_dict(result["spec"]) == spec
+    assert [r["seed"] for r in result["rows"]] == [0, 1]
+    assert all(r["lengths"] == [4, 4] and r["protocol"] == "episodes" for r in result["rows"])
+    assert "seed 1:" in out
+
+
+def test_run_refuses_a_spec_with_an_unknown_key(capsys, tmp_path):
+    path = tmp_path / "spec.json"
+    path.write_text(json.dumps({"model": {"name": "MLP", "epoch": 3}}))
+    code, _, err = run(capsys, "run", str(path))
+    assert code == 2 and "unknown key 'epoch' in spec.model" in err and "'epochs'" in err
+    assert not (tmp_path / "spec.result.json").exists()

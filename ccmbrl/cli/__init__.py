@@ -1,9 +1,10 @@
-"""The ``ccmbrl`` command line: ``demo | collect | train | evaluate | sweep | compare``.
+"""The ``ccmbrl`` command line: ``demo | run | collect | train | evaluate | sweep | compare``.
 
 Each subcommand is a thin layer over a library function (:func:`ccmbrl.sweep.run_sweep`,
-:func:`ccmbrl.data.collect`, :func:`ccmbrl.training.fit`, :mod:`ccmbrl.evaluation`,
-:func:`ccmbrl.compare.compare`). Input a user can fix (an unknown env id, a bad β list, an
-unwritable output folder) ends with a one-line message and exit code 2, never a traceback.
+:func:`ccmbrl.experiment.run`, :func:`ccmbrl.data.collect`, :func:`ccmbrl.training.fit`,
+:mod:`ccmbrl.evaluation`, :func:`ccmbrl.compare.compare`). Input a user can fix (an unknown
+env id, a bad β list, an unwritable output folder) ends with a one-line message and exit
+code 2, never a traceback.
 Env ids with a sweep preset (:data:`ccmbrl.sweep.PRESETS`) get that preset's env settings by
 default (the pendulum: the paper's ``dt=0.1``), so ``collect``, ``train``, ``evaluate`` and
 ``sweep`` agree.
@@ -30,6 +31,7 @@ from ccmbrl.cli.commands import (
     cmd_compare,
     cmd_demo,
     cmd_evaluate,
+    cmd_run,
     cmd_sweep,
     cmd_train,
     eval_config,
@@ -51,6 +53,7 @@ __all__ = [
     "cmd_compare",
     "cmd_demo",
     "cmd_evaluate",
+    "cmd_run",
     "cmd_sweep",
     "cmd_train",
     "eval_config",

@@ -113,12 +113,33 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from ccmbrl.demo import DemoConfig, run_demo
 
     out = check_out_dir(args.out)
-    cfg = DemoConfig.quick() if args.quick else DemoConfig()
+    env_id = check_env_id(args.env)
+    cfg = DemoConfig.quick(env_id) if args.quick else DemoConfig.for_env(env_id)
     if args.seed is not None:
         cfg.seed = args.seed
     if args.beta is not None:
         cfg.beta = _beta_flag(args.beta)
     run_demo(out, cfg, progress_bar=not args.quiet, verbose=not args.quiet, threads=args.threads)
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """``ccmbrl run SPEC.json``: one experiment spec (:class:`ccmbrl.experiment.ExperimentSpec`)
+    run by :func:`ccmbrl.experiment.run`; its result JSON is written atomically."""
+    from ccmbrl.experiment import ExperimentSpec, run
+
+    spec_path = Path(args.spec)
+    if not spec_path.is_file():
+        raise CLIError(f"no spec file at {args.spec!r}: write one with ExperimentSpec(...).save()")
+    spec = ExperimentSpec.load(spec_path)
+    out = check_out_file(args.out or spec_path.with_name(spec_path.stem + ".result.json"))
+    result = run(spec, progress_bar=not args.quiet)
+    path = result.save(out)
+    for row in result.rows:
+        scores = {k: round(row[k], 4) for k in ("time_in_goal", "return") if k in row}
+        print(f"seed {row['seed']}: {json.dumps(scores)}; {row['ms_per_action']:.1f} ms/action, "
+              f"train {row['train_s']:.0f} s")  # fmt: skip
+    print(f"result written to {path}")
     return 0
 
 

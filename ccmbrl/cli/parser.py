@@ -11,6 +11,7 @@ from ccmbrl.cli.commands import (
     cmd_compare,
     cmd_demo,
     cmd_evaluate,
+    cmd_run,
     cmd_sweep,
     cmd_train,
 )
@@ -104,7 +105,13 @@ SAMPLERS = ("uniform", "rollout")
 
 
 #: What each subcommand's torch threads are for (see :mod:`ccmbrl.threads`).
-_THREAD_WORK = {"train": "fit", "evaluate": "plan", "collect": "plan", "compare": "plan"}
+_THREAD_WORK = {
+    "run": "fit",
+    "train": "fit",
+    "evaluate": "plan",
+    "collect": "plan",
+    "compare": "plan",
+}
 
 
 def _threads_arg(text: str) -> int | str:
@@ -174,6 +181,12 @@ def build_parser() -> argparse.ArgumentParser:
         cmd_demo,
         "the main job: swing the pendulum up from pixels, next to the oracle (~10 min on 2 cores)",
     )
+    sp.add_argument(
+        "--env",
+        default=DEMO_ENV,
+        help="pixel env: any ccmbrl/Pixel* id (its own protocol and horizon; the pendulum keeps "
+        "the embedded dt = 0.1, 10 starts × 50 steps)",
+    )
     sp.add_argument("--out", default="demo_out", help="output folder")
     sp.add_argument(
         "--seed", type=int, default=None, help="seed of data, models and planner (default 0)"
@@ -182,6 +195,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--beta", type=float, default=None, help="β of the regularised row (default 1e-4)"
     )
     sp.add_argument("--quick", action="store_true", help="a seconds-long smoke run")
+
+    sp = add("run", cmd_run, "run one experiment spec (JSON, ccmbrl.experiment.ExperimentSpec)")
+    sp.add_argument("spec", metavar="SPEC.json", help="the spec file")
+    sp.add_argument("--out", help="result JSON to write (default: SPEC.result.json beside it)")
 
     sp = add("collect", cmd_collect, "collect a transition dataset from a pixel env")
     env_args(sp)

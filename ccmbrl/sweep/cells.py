@@ -4,7 +4,8 @@ Top-level functions, so that spawned processes and Ray can import them: :func:`r
 the β = 0 base model of a seed, :func:`run_cell` trains and scores one (β, seed) cell (for the
 ``refit`` protocol: refits the base model's latent dynamics with the β, :func:`_refit`). Every
 closed-loop score, the cells' and the oracle reference's (and ``ccmbrl evaluate``'s), comes from
-:func:`control_scores`.
+:func:`control_scores`. The work itself is :mod:`ccmbrl.experiment`'s steps on the cell's spec
+(:func:`experiment_spec`): the sweep adds only its cache, its logs and its progress ticks.
 """
 
 from __future__ import annotations
@@ -35,7 +36,14 @@ from ccmbrl.sweep.layout import (
     settings_hash,
 )
 
-__all__ = ["check_refit", "control_scores", "oracle_result", "run_base", "run_cell"]
+__all__ = [
+    "check_refit",
+    "control_scores",
+    "experiment_spec",
+    "oracle_result",
+    "run_base",
+    "run_cell",
+]
 
 #: Where workers report progress (one unit per epoch or evaluation): a callable, set inline by
 #: :func:`_map` or in each pool worker by :func:`_init_worker`.
@@ -52,12 +60,60 @@ def _init_worker(queue: Any) -> None:
     _PROGRESS = queue.put
 
 
+def experiment_spec(
+    cfg: SweepConfig, seed: int = 0, beta: float = 0.0, *, epochs: int | None = None
+) -> Any:
+    """The experiment of one cell of the sweep (:class:`ccmbrl.experiment.ExperimentSpec`).
+
+    :param cfg: the sweep config
+    :param seed: the cell's seed (data, initialisation, training, planner, start states)
+    :param beta: the cell's β
+    :param epochs: epochs of the training run (``None``: the model's recipe)
+    :return: the spec
+    """
+    from ccmbrl import experiment as xp
+
+    planner_kwargs = dict(cfg.planner_kwargs)
+    horizon = planner_kwargs.pop("horizon", None)
+    planner_seed = planner_kwargs.pop("seed", None)
+    if horizon is None:  # the protocol's horizon is the sweep's explicit override
+        from ccmbrl.evaluation import get_protocol
+
+        horizon = get_protocol(cfg.eval_protocol).horizon
+    loss_kwargs = dict(cfg.loss_kwargs)
+    criterion = loss_kwargs.pop("criterion", "log_det")
+    return xp.ExperimentSpec(
+        env=xp.EnvSpec(cfg.env_id, cfg.env_kwargs),
+        data=xp.DataSpec(
+            n=cfg.n_train, held_out=cfg.n_eval_data, seed=seed, held_out_seed=100_000 + seed
+        ),
+        model=xp.ModelSpec(
+            cfg.model,
+            cfg.model_kwargs,
+            epochs=epochs,
+            batch_size=cfg.batch_size,
+            lr=cfg.lr,
+            dynamics_epochs=cfg.epochs_finetune,
+        ),  # fmt: skip
+        # β = 0 also gets the plugin (weight 0): its controllability is logged like every other run
+        controllability=xp.ControllabilitySpec(beta, criterion, loss_kwargs),
+        planner=xp.PlannerSpec(cfg.planner, horizon, planner_kwargs, planner_seed),
+        protocol=xp.ProtocolSpec(
+            cfg.eval_protocol,
+            cfg.n_starts,
+            cfg.eval_steps,
+            getattr(cfg, "objective", "quadratic"),
+            state_Q=cfg.state_Q,
+            state_R=cfg.state_R,
+        ),  # fmt: skip
+        seeds=[seed],
+    )
+
+
 def _make_env(cfg: SweepConfig):
-    import gymnasium as gym
+    from ccmbrl import experiment as xp
 
-    import ccmbrl  # noqa: F401  (registers the ccmbrl/ ids in a fresh worker)
-
-    return gym.make(cfg.env_id, **cfg.env_kwargs)
+    return xp.make_env(experiment_spec(cfg))
 
 
 def _dataset(cfg: SweepConfig, out: Path, seed: int, split: str):
@@ -66,19 +122,15 @@ def _dataset(cfg: SweepConfig, out: Path, seed: int, split: str):
     The settings file is written before the dataset (which is saved atomically), so a folder
     that exists is complete and was collected with the settings beside it.
     """
-    from ccmbrl.data import TransitionDataset, collect
+    from ccmbrl import experiment as xp
+    from ccmbrl.data import TransitionDataset
 
     path = _data_path(out, seed, split)
     if path.is_dir():
         return TransitionDataset.load(path)
     settings = _data_settings(cfg, seed, split)
-    env = _make_env(cfg)
-    try:
-        data_seed = seed if split == "train" else 100_000 + seed
-        n = cfg.n_train if split == "train" else cfg.n_eval_data
-        ds = collect(env, n, sampler="uniform", seed=data_seed)
-    finally:
-        env.close()
+    split_name = "train" if split == "train" else "held_out"
+    ds = xp.make_dataset(experiment_spec(cfg, seed), split=split_name, seed=seed)
     write_json(
         _data_meta(out, seed, split), {"settings": settings, "hash": settings_hash(settings)}
     )
@@ -96,27 +148,19 @@ def _logger(out: Path, name: str):
 
 
 def _train(cfg: SweepConfig, out: Path, seed: int, beta: float, epochs: int, init_from, name: str):
-    import torch
+    from ccmbrl import experiment as xp
 
-    from ccmbrl.losses import ControllabilityLoss
-    from ccmbrl.models import model_class
-    from ccmbrl.recipes import train_model
-
-    torch.manual_seed(seed)
-    env = _make_env(cfg)
-    model = model_class(cfg.model).for_env(env, **cfg.model_kwargs)
+    # the base model keeps the recipe's dynamics epochs; only a refit cell takes epochs_finetune
+    spec = experiment_spec(cfg, seed, beta, epochs=epochs).replace(model={"dynamics_epochs": None})
+    env = xp.make_env(spec)
+    model = xp.build_model(spec, env, seed=seed)
     env.close()
     ds = _dataset(cfg, out, seed, "train")
-    # β = 0 also gets the plugin (weight 0): its controllability is logged like every other run
-    plugins = [ControllabilityLoss(beta=beta, **cfg.loss_kwargs)]
     logger = _logger(out, name)
-    history = train_model(
+    history = xp.train(
+        spec,
         model,
         ds,
-        plugins=plugins,
-        epochs=epochs,
-        batch_size=cfg.batch_size,
-        lr=cfg.lr,
         seed=seed,
         init_from=init_from,
         logger=logger,
@@ -159,28 +203,20 @@ def _refit(cfg: SweepConfig, out: Path, seed: int, beta: float, name: str):
     stage: its batch size and learning rate; the refit continues the base model's dynamics, so
     β = 0 gets the same extra epochs as every other β).
     """
-    import dataclasses
-
     import torch
 
-    from ccmbrl.losses import ControllabilityLoss
+    from ccmbrl import experiment as xp
     from ccmbrl.models import WorldModel
-    from ccmbrl.recipes import run_stage
 
     torch.manual_seed(seed)
     model = WorldModel.load(_model_path(out, seed, "base"))
-    stage = _dynamics_stage(model)
-    if stage is None:
-        raise ValueError(f"{type(model).__name__} has no 'dynamics' recipe stage to refit")
-    # fit_kwargs: the refit's own TensorBoard run and progress ticks
-    stage = dataclasses.replace(stage, epochs=int(cfg.epochs_finetune), fit_kwargs=True)
     ds = _dataset(cfg, out, seed, "train")
     logger = _logger(out, name)
-    history = run_stage(
+    # the refit's own TensorBoard run and progress ticks (experiment.refit_dynamics passes them)
+    history = xp.refit_dynamics(
+        experiment_spec(cfg, seed, beta),
         model,
-        stage,
         ds,
-        plugins=[ControllabilityLoss(beta=beta, **cfg.loss_kwargs)],
         seed=seed,
         logger=logger,
         dump_logs=True,
@@ -290,9 +326,11 @@ def control_scores(
     is ``None``. The sweep's cells, its oracle reference and ``ccmbrl evaluate`` all score here.
 
     The planner is ``make_planner(cfg.planner, horizon=protocol.horizon, seed=seed,
-    **cfg.planner_kwargs)`` (``planner_kwargs`` may set the horizon). Its objective is
-    ``cfg.objective``: the protocol's latent goal cost (``"quadratic"``), or the return predicted by
-    the model's reward head (``"return"``: ``RewardObjective(model)``; the oracle's true reward).
+    **cfg.planner_kwargs)`` (``planner_kwargs`` may set the horizon), through
+    :func:`ccmbrl.experiment.make_controller` and :func:`ccmbrl.experiment.evaluate`. Its
+    objective is ``cfg.objective``: the protocol's latent goal cost (``"quadratic"``), or the
+    return predicted by the model's reward head (``"return"``: ``RewardObjective(model)``; the
+    oracle's true reward).
 
     :param cfg: the config (``eval_protocol``, ``planner``, ``planner_kwargs``, ``n_starts``,
         ``eval_steps``, ``state_Q``, ``state_R``, ``objective``)
@@ -302,30 +340,13 @@ def control_scores(
     :param progress_bar: a bar over start states
     :return: :func:`ccmbrl.evaluation.evaluate_controller`'s dict
     """
-    from ccmbrl import evaluation as ev
-    from ccmbrl.planning import RewardObjective, make_planner
+    from ccmbrl import experiment as xp
 
-    protocol = ev.get_protocol(cfg.eval_protocol)
-    kwargs = {"horizon": protocol.horizon, "seed": seed, **cfg.planner_kwargs}
-    planner = make_planner(cfg.planner, **kwargs)
-    objective = getattr(cfg, "objective", "quadratic")
+    spec = experiment_spec(cfg, seed)
     if model is None:
-        controller = ev.oracle_controller(env, protocol, planner, objective=objective)
-    elif objective == "return":
-        controller = ev.mpc_controller(model, env, planner, protocol, cost=RewardObjective(model))
-    else:
-        controller = ev.mpc_controller(model, env, planner, protocol)
-    return ev.evaluate_controller(
-        controller,
-        env,
-        protocol,
-        n_starts=cfg.n_starts,
-        steps=cfg.eval_steps,
-        state_Q=cfg.state_Q,
-        state_R=cfg.state_R,
-        seed=seed,
-        progress_bar=progress_bar,
-    )
+        spec = spec.replace(model={"name": xp.ORACLE, "kwargs": {}})
+    controller = xp.make_controller(spec, model, env, seed=seed)
+    return xp.evaluate(spec, controller, env, seed=seed, progress_bar=progress_bar)
 
 
 def oracle_result(cfg: SweepConfig, out: str | os.PathLike, seed: int = 0) -> dict:
