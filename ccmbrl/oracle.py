@@ -15,39 +15,25 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from ccmbrl.envs import ENV_RECORDS, EnvRecord, base_env_id
 from ccmbrl.models.base import WorldModel
 from ccmbrl.tasks import get_task
 
-# Gymnasium's defaults (Pendulum-v1 and CartPole-v1 __init__), used when no env instance is given.
-_PENDULUM = {"dt": 0.05, "g": 10.0, "m": 1.0, "l": 1.0, "max_speed": 8.0, "max_torque": 2.0}
-_CARTPOLE = {
-    "dt": 0.02,
-    "gravity": 9.8,
-    "masscart": 1.0,
-    "masspole": 0.1,
-    "length": 0.5,
-    "force_mag": 10.0,
-    "kinematics_integrator": "euler",
-}
-_OBS_SHAPES = {"Pendulum": (2, 48, 48), "CartPole": (2, 80, 80)}
 
-
-def _family(base_id: str) -> str:
-    """``"Pendulum"`` or ``"CartPole"`` for a Gymnasium id such as ``"Pendulum-v1"``."""
-    if not isinstance(base_id, str):
-        raise TypeError(f"base_id={base_id!r} is not a string: pass e.g. 'Pendulum-v1'")
-    name = base_id.split("/")[-1].split("-v")[0]
-    if name in _OBS_SHAPES:
-        return name
-    hint = (
-        " (that looks like a pixel env id: pass its base id, e.g. ccmbrl.envs.base_env_id(env))"
-        if "/" in base_id or name.startswith("Pixel")
-        else ""
-    )
-    raise ValueError(
-        f"base_id={base_id!r} is not supported: StateOracle knows 'Pendulum-v1' and "
-        f"'CartPole-v1'{hint}"
-    )
+def _oracle_record(env: Any) -> EnvRecord:
+    """The record of the env (an id, pixel ids included, or an env) whose exact dynamics the
+    oracle has: its ``oracle_family``, ``physics`` and ``default_dt``."""
+    if not isinstance(env, (str, gym.Env)):
+        raise TypeError(f"base_id={env!r} is not a string: pass e.g. 'Pendulum-v1'")
+    base = base_env_id(env)
+    record = ENV_RECORDS.get(base)
+    if record is None or record.oracle_family is None or record.physics is None:
+        known = sorted(k for k, r in ENV_RECORDS.items() if r.oracle_family is not None)
+        raise ValueError(
+            f"{base!r} has no exact dynamics in StateOracle, which knows {known}: plan on a "
+            "learned model for this env"
+        )
+    return record
 
 
 class StateOracle(WorldModel):
@@ -63,13 +49,16 @@ class StateOracle(WorldModel):
     The oracle cannot see pixels: :meth:`encode` takes true states ``(..., d)`` (e.g.
     ``info["state"]`` or ``env.unwrapped.state``), and raises a clear error on images.
 
-    :param base_id: Gymnasium id of the base env, ``"Pendulum-v1"`` or ``"CartPole-v1"``
-        (ignored when ``env`` is given)
+    :param base_id: Gymnasium id of the base env, ``"Pendulum-v1"`` or ``"CartPole-v1"``, or a
+        pixel id of one (its base id is asked of ``ccmbrl.envs.base_env_id``); ignored when
+        ``env`` is given. The env's record (``ccmbrl.envs.EnvRecord``) says which dynamics it
+        has (``oracle_family``) and their constants (``physics``, ``default_dt``)
     :param dt: integration step in seconds (Pendulum ``dt``, CartPole ``tau``); default the env's
     :param env: an env (any wrappers, pixel env included); its unwrapped physics constants
         (dt, masses, limits, integrator) are copied, so the oracle matches that env exactly
     :param obs_shape: observation shape of the pixel env this oracle stands in for
-        (only recorded, never read); default ``(2, 48, 48)`` Pendulum, ``(2, 80, 80)`` CartPole
+        (only recorded, never read); default the record's pixel view ``(frames, *image_size)``:
+        ``(2, 48, 48)`` Pendulum, ``(2, 80, 80)`` CartPole
     """
 
     #: no pixels: its "latent" is the true state (render states with ``ccmbrl.envs.render_states``)
@@ -83,38 +72,30 @@ class StateOracle(WorldModel):
         env: gym.Env | None = None,
         obs_shape: tuple[int, ...] | None = None,
     ) -> None:
-        if env is not None:
-            family, params = self._params_from_env(env)
+        record = _oracle_record(base_id if env is None else env)
+        family = record.oracle_family
+        if env is not None:  # the env's own constants, which may differ from Gymnasium's
+            base = env.unwrapped
+            params = {"dt": record.env_dt(env)}
+            params.update({k: _number(getattr(base, k)) for k in record.physics})
         else:
-            family = _family(base_id)
-            params = dict(_PENDULUM if family == "Pendulum" else _CARTPOLE)
+            params = {"dt": record.default_dt, **record.physics}
         if dt is not None:
             if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
                 raise ValueError(f"dt={dt!r} must be a positive number of seconds, e.g. 0.05")
             params["dt"] = float(dt)
-        shape = tuple(obs_shape) if obs_shape is not None else _OBS_SHAPES[family]
+        shape = (
+            tuple(obs_shape)
+            if obs_shape is not None
+            else (record.frames, *record.image_size)  # the record's pixel view
+        )
         latent_dim, action_dim = (3, 1) if family == "Pendulum" else (4, 2)
         super().__init__(shape, action_dim, latent_dim)
         self.family = family
-        self.base_id = "Pendulum-v1" if family == "Pendulum" else "CartPole-v1"
+        self.base_id = record.base_id
         self.params = params
         self.dt = params["dt"]
         self.state_dim = 2 if family == "Pendulum" else 4
-
-    @staticmethod
-    def _params_from_env(env: gym.Env) -> tuple[str, dict[str, Any]]:
-        base = env.unwrapped
-        name = type(base).__name__
-        if name == "PendulumEnv":
-            return "Pendulum", {k: float(getattr(base, k)) for k in _PENDULUM}
-        if name == "CartPoleEnv":
-            params = {k: getattr(base, k) for k in _CARTPOLE if k != "dt"}
-            params["dt"] = float(base.tau)
-            return "CartPole", params
-        raise ValueError(
-            f"env {env!r} wraps {name}, which StateOracle does not know: it supports "
-            "Pendulum-v1 and CartPole-v1"
-        )
 
     @property
     def action_space(self) -> gym.Space:
@@ -240,8 +221,8 @@ class StateOracle(WorldModel):
     def continuation(
         self, z: torch.Tensor, a: torch.Tensor, z_next: torch.Tensor
     ) -> torch.Tensor | None:
-        """CartPole: 1 while the next state is inside Gymnasium's limits (|x| ≤ 2.4, |θ| ≤ 12°),
-        else 0. Pendulum: ``None`` (it never terminates).
+        """CartPole: 1 while the next state is inside its record's limits (Gymnasium's |x| ≤ 2.4,
+        |θ| ≤ 12°), else 0. Pendulum: ``None`` (it never terminates).
 
         :param z: latents before the step
         :param a: model-space actions
@@ -250,8 +231,7 @@ class StateOracle(WorldModel):
         """
         if self.family == "Pendulum":
             return None
-        inside = (z_next[..., 0].abs() <= 2.4) & (z_next[..., 2].abs() <= 12 * math.pi / 180)
-        return inside.to(z_next.dtype)
+        return ENV_RECORDS[self.base_id].within_limits(z_next).to(z_next.dtype)
 
     def transition(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Gymnasium's step in torch on latents ``(..., n)`` and model actions ``(..., m)``.
@@ -299,6 +279,14 @@ class StateOracle(WorldModel):
 
 
 # -- task facts (kept as functions for the planners' API; the facts live in ccmbrl.tasks) ------
+def _number(value: Any) -> Any:
+    """A physics constant as read from an env: numbers as float, anything else (an integrator's
+    name) as it is."""
+    if isinstance(value, (int, float, np.number)) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
 def goal_state_for(base_id: str) -> np.ndarray:
     """The regulation goal of a known task as a true state (float64), from :mod:`ccmbrl.tasks`.
 
@@ -313,10 +301,9 @@ def goal_state_for(base_id: str) -> np.ndarray:
 def default_horizon(base_id: str, dt: float | None = None) -> int:
     """A planning horizon that can solve the task (:meth:`ccmbrl.tasks.Task.default_horizon`).
 
-    Pendulum: ``ceil(2.0 / dt)`` steps (40 at Gymnasium's dt = 0.05, 20 at the paper's dt = 0.1):
-    with the true dynamics a 1 s look-ahead swings up from PCC's starts only 41% of the time
-    against 63% at 2 s (docs/planners.md). CartPole: ``ceil(1.0 / τ)`` (50 at τ = 0.02: at
-    0.2 s even the true dynamics let the cart run off the track within 500 steps).
+    Pendulum: ``ceil(2.0 / dt)`` steps (40 at Gymnasium's dt = 0.05, 20 at the paper's dt = 0.1);
+    CartPole: ``ceil(1.0 / τ)`` (50 at τ = 0.02). docs/planners.md shows why shorter look-aheads
+    fail even with the true dynamics.
 
     :param base_id: Gymnasium id of the base env
     :param dt: the env's time step in seconds (default: Gymnasium's)

@@ -1,21 +1,27 @@
-"""Gymnasium ids for pixel envs: ``register_pixel_env`` and the five built-in ``ccmbrl/`` ids."""
+"""Registration: :func:`register_env` (an env's record, and its pixel id with Gymnasium),
+:func:`register_pixel_env` (a pixel id of any Gymnasium env) and :func:`get_env_record`."""
 
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
+from ccmbrl.envs.record import _RECORDS, EnvRecord, RecordView
 from ccmbrl.envs.renderers import get_renderer
-from ccmbrl.envs.wrappers import PixelObservation, _check_frames, _check_image_size
+from ccmbrl.envs.wrappers import PixelObservation, _check_frames, _check_image_size, base_env_id
 
 # The names classic-control envs give their integration step (Pendulum and Acrobot ``dt``,
-# CartPole ``tau``); the env itself says which it has, so no per-env table lives here (the
-# tasks keep the facts about envs, ccmbrl.tasks.Task.dt_attribute).
+# CartPole ``tau``); the env itself says which it has, so a user's env without a record gets
+# ``dt=`` too (the records name theirs as EnvRecord.dt_attribute, for reading the step back).
 _DT_NAMES = ("dt", "tau")
+
+#: The package's own namespace of pixel ids (the built-in records' pixel versions).
+BUILTIN_NAMESPACE = "ccmbrl/"
 
 
 def make_pixel_env(
@@ -94,7 +100,7 @@ def register_pixel_env(
     """
     if not isinstance(env_id, str) or not env_id:
         raise TypeError(f"env_id={env_id!r} must be a non-empty string, e.g. 'my/PixelAcrobot-v0'")
-    if env_id.startswith("ccmbrl/"):
+    if env_id.startswith(BUILTIN_NAMESPACE):
         raise ValueError(
             f"env_id={env_id!r} is in the ccmbrl/ namespace, which holds the built-in pixel envs: "
             f"register it under your own, e.g. {'my/' + env_id.removeprefix('ccmbrl/')!r}"
@@ -147,14 +153,98 @@ def _register(
     )
 
 
-# Renderers are given by name so the registered kwargs stay plain (JSON-able) values.
-BUILTIN_PIXEL_ENVS: dict[str, tuple[str, tuple[int, int]]] = {
-    "ccmbrl/PixelPendulum-v1": ("Pendulum-v1", (48, 48)),
-    "ccmbrl/PixelCartPole-v1": ("CartPole-v1", (80, 80)),
-    "ccmbrl/PixelAcrobot-v1": ("Acrobot-v1", (64, 64)),
-    "ccmbrl/PixelMountainCar-v0": ("MountainCar-v0", (64, 64)),
-    "ccmbrl/PixelMountainCarContinuous-v0": ("MountainCarContinuous-v0", (64, 64)),
-}
+def register_env(record: EnvRecord, *, overwrite: bool = False) -> EnvRecord:
+    """Register (or replace) the record of a base env: the one registration of an env's facts.
 
-for _env_id, (_base, _size) in BUILTIN_PIXEL_ENVS.items():
-    _register(_env_id, _base, _size, 2, _base, overwrite=False)
+    Every fact ccmbrl asks about the env comes from the record: its renderer, state sampler,
+    task (goal, horizon, termination), oracle facts and default protocol. When the record names
+    a ``pixel_id``, that id is registered with Gymnasium too, as :func:`register_pixel_env` would
+    (the renderer given by the base id's name, so the registered kwargs stay plain values).
+    Registering the same record again (a rerun notebook cell) changes nothing; a pixel id
+    registered already with other settings is refused unless ``overwrite=True``.
+
+    :param record: the :class:`EnvRecord`
+    :param overwrite: replace a pixel id registered already with other settings
+    :return: the record
+    """
+    return _register_record(record, builtin=False, overwrite=bool(overwrite))
+
+
+def _register_record(record: EnvRecord, *, builtin: bool, overwrite: bool = False) -> EnvRecord:
+    """:func:`register_env`, with the ``ccmbrl/`` pixel namespace open to the built-in records."""
+    if not isinstance(record, EnvRecord):
+        raise TypeError(
+            f"record={record!r} is not a ccmbrl.envs.EnvRecord: build one with "
+            "EnvRecord(base_id, ...)"
+        )
+    if record.pixel_model_kwargs and not builtin:
+        warnings.warn(
+            f"pixel_model_kwargs={dict(record.pixel_model_kwargs)!r} of {record.base_id!r} is "
+            "deprecated: it is a model option, not a fact of the env. Describe the env with "
+            "configuration=(...) ('angle' or 'linear' per position coordinate) and pass model "
+            "options to the model itself",
+            DeprecationWarning,
+            stacklevel=3,
+        )
+    pixel_id = record.pixel_id
+    if pixel_id is not None:
+        if not builtin and pixel_id.startswith(BUILTIN_NAMESPACE):
+            raise ValueError(
+                f"pixel_id={pixel_id!r} is in the ccmbrl/ namespace, which holds the built-in "
+                f"pixel envs: name it in your own, e.g. "
+                f"{'my/' + pixel_id.removeprefix(BUILTIN_NAMESPACE)!r}"
+            )
+        if record.image_size is None:
+            raise ValueError(
+                f"pixel_id={pixel_id!r} needs the image size of its frames: pass "
+                "EnvRecord(..., image_size=(H, W)), e.g. image_size=(64, 64)"
+            )
+    old = _RECORDS.get(record.base_id)
+    _RECORDS[record.base_id] = record  # first, so the pixel id can name the record's renderer
+    try:
+        if pixel_id is not None:
+            renderer = None if record.renderer is None else record.base_id
+            _register(
+                pixel_id, record.base_id, record.image_size, record.frames, renderer,
+                overwrite=overwrite,
+            )  # fmt: skip
+    except BaseException:
+        if old is None:
+            del _RECORDS[record.base_id]
+        else:
+            _RECORDS[record.base_id] = old
+        raise
+    return record
+
+
+def get_env_record(env: Any) -> EnvRecord:
+    """The record of an env: of a base env id, a registered pixel id's base, or an env instance.
+
+    :param env: e.g. ``"Pendulum-v1"``, ``"ccmbrl/PixelPendulum-v1"`` or an env (any wrappers)
+    :return: the record
+    """
+    base = base_env_id(env)
+    record = _RECORDS.get(base)
+    if record is None:
+        raise ValueError(
+            f"no env record is registered for {base!r} (known: {sorted(_RECORDS)}): register one "
+            f"with ccmbrl.envs.register_env(EnvRecord({base!r}, ...))"
+        )
+    return record
+
+
+#: Every env record, by base id (read-only; :func:`register_env` writes it).
+ENV_RECORDS: RecordView[EnvRecord] = RecordView("ENV_RECORDS", lambda record: record)
+
+#: The built-in pixel envs: ``{pixel id: (base id, image size)}``, a read-only view of the records
+#: whose pixel id is in the ``ccmbrl/`` namespace.
+BUILTIN_PIXEL_ENVS: RecordView[tuple[str, tuple[int, int]]] = RecordView(
+    "BUILTIN_PIXEL_ENVS",
+    lambda record: (
+        (record.base_id, record.image_size)
+        if (record.pixel_id or "").startswith(BUILTIN_NAMESPACE)
+        else None
+    ),
+    key=lambda record: record.pixel_id,
+    register_with="ccmbrl.envs.register_env(EnvRecord(..., pixel_id=...))",
+)

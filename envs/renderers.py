@@ -39,6 +39,7 @@ from ccmbrl.envs._raster import (
     _place_one,
     _rect,
 )
+from ccmbrl.envs.record import RecordView
 
 # Grey levels of Gymnasium's colours after GrayscaleObservation (0.2125 R + 0.7154 G + 0.0721 B).
 _WHITE = 255
@@ -298,20 +299,20 @@ class MountainCarRenderer(Renderer):
         return parts
 
 
-#: Fast renderers keyed by Gymnasium base id; each is ``renderer(state, size) -> uint8 (H, W)``.
-RENDERERS: dict[str, Callable[..., np.ndarray]] = {
-    "Pendulum-v1": PendulumRenderer(),
-    "CartPole-v1": CartPoleRenderer(),
-    "Acrobot-v1": AcrobotRenderer(),
-    "MountainCar-v0": MountainCarRenderer(goal_position=0.5),
-    "MountainCarContinuous-v0": MountainCarRenderer(goal_position=0.45),
-}
+#: The renderers of the env records, by Gymnasium base id (a read-only view: each record says its
+#: own, ``EnvRecord(renderer=...)``); each is ``renderer(state, size) -> uint8 (H, W)``.
+RENDERERS: RecordView[Callable[..., np.ndarray]] = RecordView(
+    "RENDERERS",
+    lambda record: record.renderer,
+    register_with="ccmbrl.envs.register_env(EnvRecord(base_id, renderer=...))",
+)
 
 
 def get_renderer(renderer: str | Callable[..., np.ndarray]) -> Callable[..., np.ndarray]:
-    """Resolve a renderer given by base id (a key of :data:`RENDERERS`) or as a callable.
+    """Resolve a renderer given by base id (the renderer of that env's record) or as a callable.
 
-    :param renderer: a key of :data:`RENDERERS` or a callable ``(state, size) -> uint8 (H, W)``
+    :param renderer: a base id whose record has a renderer (a key of :data:`RENDERERS`), or a
+        callable ``(state, size) -> uint8 (H, W)``
     :return: the renderer callable
     """
     if callable(renderer):

@@ -1,18 +1,24 @@
 """State samplers: true states drawn uniformly from a per-env box, for ``sampler="uniform"``.
 
-A sampler is ``fn(rng: np.random.Generator, n: int) -> np.ndarray`` of shape ``(n, d)`` (float64),
-keyed by the Gymnasium base id. Register your own with :func:`register_state_sampler`.
+A sampler is ``fn(rng: np.random.Generator, n: int) -> np.ndarray`` of shape ``(n, d)`` (float64).
+Each env's sampler is a field of its record (``EnvRecord.state_sampler``);
+:func:`register_state_sampler` and :func:`get_state_sampler` are the front doors onto it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import dataclasses
+from collections.abc import Sequence
 
 import numpy as np
 
-StateSampler = Callable[[np.random.Generator, int], np.ndarray]
+from ccmbrl.envs.record import _RECORDS, EnvRecord, StateSampler
 
-_SAMPLERS: dict[str, StateSampler] = {}
+__all__ = ["StateSampler", "box_sampler", "get_state_sampler", "register_state_sampler"]
+
+# The registry a test fixture snapshots and restores around user code (tests/test_docs_code.py):
+# samplers are fields of the env records now, so restoring the records restores them.
+_SAMPLERS = _RECORDS
 
 
 def box_sampler(low: Sequence[float], high: Sequence[float]) -> StateSampler:
@@ -36,7 +42,8 @@ def box_sampler(low: Sequence[float], high: Sequence[float]) -> StateSampler:
 
 
 def register_state_sampler(base_id: str, fn: StateSampler) -> None:
-    """Register (or replace) the state sampler of a base env id.
+    """Register (or replace) the state sampler of a base env id: the ``state_sampler`` of its
+    record (a record is made for an env that has none yet).
 
     :param base_id: Gymnasium id of the base env, e.g. ``"Pendulum-v1"``
     :param fn: ``fn(rng: np.random.Generator, n: int) -> (n, d)`` array of true states
@@ -48,34 +55,27 @@ def register_state_sampler(base_id: str, fn: StateSampler) -> None:
             f"state sampler {fn!r} is not callable: pass fn(rng, n) -> (n, d) states, e.g. "
             "ccmbrl.envs.box_sampler(low, high)"
         )
-    _SAMPLERS[base_id] = fn
+    old = _RECORDS.get(base_id)
+    # only the sampler changes: the record's pixel id is registered with Gymnasium already
+    _RECORDS[base_id] = (
+        EnvRecord(base_id, state_sampler=fn)
+        if old is None
+        else dataclasses.replace(old, state_sampler=fn)
+    )
 
 
 def get_state_sampler(base_id: str) -> StateSampler:
-    """The state sampler registered for a base env id.
+    """The state sampler of a base env id (its record's ``state_sampler``).
 
     :param base_id: Gymnasium id of the base env, e.g. ``"Pendulum-v1"``
     :return: ``fn(rng, n) -> (n, d)`` float64 states
     """
-    if base_id not in _SAMPLERS:
+    record = _RECORDS.get(base_id) if isinstance(base_id, str) else None
+    if record is None or record.state_sampler is None:
+        known = sorted(k for k, r in _RECORDS.items() if r.state_sampler is not None)
         raise ValueError(
-            f"no state sampler is known for {base_id!r} (known: {sorted(_SAMPLERS)}): register one "
+            f"no state sampler is known for {base_id!r} (known: {known}): register one "
             f"with ccmbrl.envs.register_state_sampler({base_id!r}, box_sampler(low, high)), or "
             "collect with sampler='rollout'"
         )
-    return _SAMPLERS[base_id]
-
-
-# Boxes over the states each env's dynamics visit. Pendulum: θ ∈ [−π, π], θ̇ ∈ [−8, 8] (its
-# speed limit). CartPole: inside its termination bounds (|x| ≤ 2.4, |θ| ≤ 12°) with the speeds a
-# random policy reaches. Acrobot and MountainCar: their full observation boxes.
-register_state_sampler("Pendulum-v1", box_sampler([-np.pi, -8.0], [np.pi, 8.0]))
-register_state_sampler(
-    "CartPole-v1", box_sampler([-2.4, -2.0, -0.2095, -2.5], [2.4, 2.0, 0.2095, 2.5])
-)
-register_state_sampler(
-    "Acrobot-v1",
-    box_sampler([-np.pi, -np.pi, -4 * np.pi, -9 * np.pi], [np.pi, np.pi, 4 * np.pi, 9 * np.pi]),
-)
-register_state_sampler("MountainCar-v0", box_sampler([-1.2, -0.07], [0.6, 0.07]))
-register_state_sampler("MountainCarContinuous-v0", box_sampler([-1.2, -0.07], [0.6, 0.07]))
+    return record.state_sampler

@@ -265,26 +265,42 @@ def reset_to_state(
     return obs, pixel._with_state(info)
 
 
-def base_env_id(env: gym.Env | str) -> str:
+_RAISE = object()  # base_env_id's "no default given": raise when the id cannot be told
+
+
+def base_env_id(env: gym.Env | str | Any, *, default: Any = _RAISE) -> str | Any:
     """The Gymnasium id of the base env under a pixel env (e.g. ``"Pendulum-v1"``): the one
     base-id lookup that every module asks.
 
-    :param env: a pixel env or a plain Gymnasium env, or an env id (a registered pixel id gives
-        its base id; any other id is returned as it is)
+    :param env: a pixel env or a plain Gymnasium env, a vector env of them (an SB3 ``VecEnv``:
+        its first env is asked), or an env id (a registered pixel id gives its base id; any other
+        id is returned as it is)
+    :param default: returned instead of raising when the base id cannot be told (as ``getattr``)
     :return: the base env id
+    :raises ValueError: when it cannot be told and no ``default`` is given
     """
     if isinstance(env, str):
         try:
             return gym.spec(env).kwargs.get("base_env_id") or env
         except gym.error.Error:  # not registered (e.g. a dataset's id from another session)
             return env
-    try:
-        found = find_pixel_wrapper(env).base_env_id
-    except TypeError:
-        found = env.unwrapped.spec.id if env.unwrapped.spec is not None else None
+    found = None
+    if isinstance(env, gym.Env):
+        try:
+            found = find_pixel_wrapper(env).base_env_id
+        except TypeError:
+            found = env.unwrapped.spec.id if env.unwrapped.spec is not None else None
+    elif callable(getattr(env, "get_attr", None)):  # an SB3 VecEnv, duck-typed (no SB3 import)
+        try:
+            found = env.get_attr("base_env_id", indices=[0])[0]
+        except AttributeError:  # not a pixel env: its own spec
+            spec = env.get_attr("spec", indices=[0])[0]
+            found = None if spec is None else spec.kwargs.get("base_env_id") or spec.id
     if found is None:
+        if default is not _RAISE:
+            return default
         raise ValueError(
-            f"cannot tell the base env id of {env!r}: create the base env with gym.make(id) so it "
-            "carries a spec"
+            f"cannot tell the base env id of {env!r}: pass a Gymnasium env (or an id, or an SB3 "
+            "VecEnv) whose base env was created with gym.make(id), so it carries a spec"
         )
     return found

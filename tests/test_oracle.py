@@ -109,11 +109,18 @@ def test_latent_state_roundtrip():
     torch.testing.assert_close(oracle.latent_to_state(oracle.state_to_latent(s)), s)
 
 
+def test_a_pixel_id_gives_the_oracle_of_its_base_env():
+    # the base id is asked of ccmbrl.envs.base_env_id, not parsed from the id
+    oracle = StateOracle("ccmbrl/PixelCartPole-v1")
+    assert oracle.base_id == "CartPole-v1" and oracle.family == "CartPole"
+    assert oracle.obs_shape == (2, 80, 80)
+
+
 def test_bad_construction():
-    with pytest.raises(ValueError, match="Acrobot"):
+    with pytest.raises(ValueError, match="'Acrobot-v1' has no exact dynamics.*CartPole-v1"):
         StateOracle("Acrobot-v1")
-    with pytest.raises(ValueError, match="base id"):
-        StateOracle("ccmbrl/PixelPendulum-v1")
+    with pytest.raises(TypeError, match="not a string"):
+        StateOracle(3)
     with pytest.raises(ValueError, match="dt"):
         StateOracle("Pendulum-v1", dt=-0.1)
     with pytest.raises(ValueError, match="MountainCar"):

@@ -9,8 +9,11 @@ Protocols (:data:`PROTOCOLS`) fix start states, episode length, goal region and 
   non-terminal state: time-in-goal is the fraction of the 50 steps the pole stays up).
 
 Angles follow Gymnasium: θ = 0 is upright for both the pendulum and the cart-pole. The env facts
-(goal state, angle indices, goal angle, strip starts, oracle weights) live in :mod:`ccmbrl.tasks`
-and are read from there when used, so a task registered later is seen too.
+(goal state, angle indices, goal angle, default protocol) live in the env's record
+(:class:`ccmbrl.envs.EnvRecord`; its task through :mod:`ccmbrl.tasks`) and are read from there
+when used, so a record registered later is seen too. Protocols are keyed by their own name, not
+by env: an env may have several (the pendulum has three); its record names its default one
+(:func:`default_protocol`).
 """
 
 from __future__ import annotations
@@ -23,14 +26,15 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ccmbrl.envs import base_env_id
-from ccmbrl.tasks import TASKS, get_task
+from ccmbrl.envs import ENV_RECORDS, base_env_id, get_env_record
+from ccmbrl.tasks import get_task
 
 __all__ = [
     "PROTOCOLS",
     "Protocol",
     "action_vector",
     "check_protocol",
+    "default_protocol",
     "get_protocol",
     "quadratic_state_cost",
     "state_feature_names",
@@ -153,6 +157,21 @@ def get_protocol(name: str | Protocol) -> Protocol:
     return PROTOCOLS[name]
 
 
+def default_protocol(env: str | gym.Env) -> Protocol:
+    """The default evaluation protocol of an env: the one its record names (``protocol=``).
+
+    :param env: an env, a pixel env id or a base env id, e.g. ``"ccmbrl/PixelCartPole-v1"``
+    :return: the protocol
+    """
+    record = get_env_record(env)
+    if record.protocol is None:
+        raise ValueError(
+            f"{record.base_id!r} names no default protocol: pass a Protocol(...) for it, or "
+            f"register one with its record, EnvRecord({record.base_id!r}, ..., protocol=name)"
+        )
+    return get_protocol(record.protocol)
+
+
 def check_protocol(protocol: str | Protocol, env: gym.Env) -> Protocol:
     """The protocol (see :func:`get_protocol`), checked to be one for ``env``'s base env.
 
@@ -223,8 +242,7 @@ def state_features(states: np.ndarray, base_id: str | None) -> np.ndarray:
     :return: ``(..., d + #angles)``
     """
     states = np.asarray(states, dtype=np.float64)
-    task = TASKS.get(base_id or "")
-    angles = task.angle_indices if task is not None else ()
+    angles = _angle_indices(base_id)
     cols = []
     for i in range(states.shape[-1]):
         if i in angles:
@@ -241,9 +259,14 @@ def state_feature_names(d: int, base_id: str | None) -> list[str]:
     :param base_id: base env id
     :return: names
     """
-    task = TASKS.get(base_id or "")
-    angles = task.angle_indices if task is not None else ()
+    angles = _angle_indices(base_id)
     names: list[str] = []
     for i in range(d):
         names += [f"cos_x{i}", f"sin_x{i}"] if i in angles else [f"x{i}"]
     return names
+
+
+def _angle_indices(base_id: str | None) -> tuple[int, ...]:
+    """The angle indices of an env's record (none for an env without a record)."""
+    record = None if base_id is None else ENV_RECORDS.get(base_env_id(base_id))
+    return () if record is None else record.angle_indices
