@@ -16,6 +16,8 @@ from ccmbrl.models.frame_ae import frame_layout
 from ccmbrl.models.frame_parts import (
     AngleVelocity,
     CirclePosition,
+    ConfigurationPosition,
+    ConfigurationVelocity,
     DifferenceVelocity,
     FlatPosition,
     FramePixels,
@@ -156,6 +158,59 @@ def test_angle_velocity_is_the_signed_turn():
     e = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]])  # a quarter turn anticlockwise
     z = AngleVelocity(2, 2.0)(e[:, 0], e[:, 1])
     torch.testing.assert_close(z[0, 2], torch.tensor(2.0 * math.pi / 2))
+
+
+def test_a_configuration_code_has_one_slot_and_one_velocity_per_coordinate():
+    kinds = ("linear", "angle", "angle")
+    position, velocity = ConfigurationPosition(kinds), ConfigurationVelocity(kinds, 4.0)
+    assert position.dim == 5 and velocity.size == 3
+    raw = torch.tensor([[0.7, 3.0, 4.0, 0.0, -2.0], [-0.1, 1.0, 0.0, 1.0, 1.0]])
+    e_prev = position(raw)
+    torch.testing.assert_close(e_prev[0], torch.tensor([0.7, 0.6, 0.8, 0.0, -1.0]))
+    # move the cart by 0.2 and turn the two angle slots by +0.1 and −0.3 rad
+    turn = lambda v, a: torch.stack(  # noqa: E731
+        [v[..., 0] * math.cos(a) - v[..., 1] * math.sin(a),
+         v[..., 0] * math.sin(a) + v[..., 1] * math.cos(a)], -1)  # fmt: skip
+    e_now = torch.cat(
+        [e_prev[:, :1] + 0.2, turn(e_prev[:, 1:3], 0.1), turn(e_prev[:, 3:], -0.3)], -1
+    )
+    z = velocity(e_prev, e_now)
+    assert z.shape == (2, 8)
+    torch.testing.assert_close(z[:, 5:] / 4.0, torch.tensor([[0.2, 0.1, -0.3]] * 2))
+    e, v = velocity.split(z)
+    torch.testing.assert_close(velocity.earlier(e, v, 1), e_prev, atol=1e-6, rtol=1e-6)
+
+
+def test_frame_ae_with_a_configuration_saves_and_loads(tmp_path):
+    model = _tiny(configuration=("linear", "angle"))
+    assert (model.position_dim, model.latent_dim) == (3, 5)
+    assert model.config()["configuration"] == ["linear", "angle"]
+    loaded = WorldModel.load(model.save(tmp_path / "m"))
+    _assert_same(model, loaded)
+    z = model.encode(_obs()).mean
+    torch.testing.assert_close(z[:, 1:3].norm(dim=-1), torch.ones(len(z)))
+
+
+def test_a_callers_layout_replaces_the_tasks_layout_as_a_whole():
+    env = gym.make("ccmbrl/PixelCartPole-v1")
+    model = FrameAE.for_env(env, configuration=("linear", "angle"), hidden=8)
+    assert model.position_dim == 3 and model.circle is False
+    assert FrameAE.for_env(env, position_dim=2, hidden=8).position_dim == 2
+    env.close()
+
+
+@pytest.mark.parametrize(
+    "kwargs, words",
+    [
+        ({"configuration": ("linear", "spin")}, "'angle' or 'linear'"),
+        ({"configuration": ()}, "'angle' or 'linear'"),
+        ({"configuration": ("angle",), "circle": True}, "leave position_dim, circle and velocity"),
+        ({"configuration": ("angle",), "position_dim": 4}, "position_dim 2"),
+    ],
+)
+def test_configuration_errors_name_the_value_and_the_fix(kwargs, words):
+    with pytest.raises(ValueError, match=words):
+        FrameAE(SHAPE, 1, **kwargs)
 
 
 def test_position_codes():

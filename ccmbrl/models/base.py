@@ -401,6 +401,11 @@ class WorldModel(nn.Module):
         }
 
     # -- construction from an env ---------------------------------------------------------------
+    #: Constructor keywords that together make the latent layout: a caller who passes any of
+    #: them to :meth:`for_env` replaces the task's layout as a whole (the task's
+    #: ``position_dim`` next to a caller's ``configuration`` would contradict it).
+    layout_keys: frozenset[str] = frozenset()
+
     @classmethod
     def task_defaults(cls, task: Any) -> dict[str, Any]:
         """Constructor arguments this model takes from a task's facts (:class:`ccmbrl.tasks.Task`),
@@ -471,7 +476,10 @@ class WorldModel(nn.Module):
             spec = env.unwrapped.spec
             base = _base_id(env) or (spec.id if spec is not None else None)
             task = TASKS.get(base or "")
-            kwargs = {**cls.task_defaults(task), **kwargs}
+            defaults = cls.task_defaults(task)
+            if cls.layout_keys & kwargs.keys():  # the caller's layout replaces the task's whole
+                defaults = {k: v for k, v in defaults.items() if k not in cls.layout_keys}
+            kwargs = {**defaults, **kwargs}
             model = cls.for_spaces(obs_space, act_space, **kwargs)
             # what the model is for, so fit refuses data of another env or time step
             from ccmbrl.data import space_to_json

@@ -32,6 +32,8 @@ from ccmbrl.models.frame_parts import (
     FRAME_ENCODERS,
     POSITION_CODES,
     VELOCITY_CODES,
+    ConfigurationPosition,
+    ConfigurationVelocity,
     FramePixels,
     SpatialSoftmaxEncoder,
 )
@@ -54,7 +56,7 @@ class FrameAE(WorldModel):
     :param action_dim: model-side action size ``m``
     :param latent_dim: ``2 · position_dim``, or ``3`` with ``velocity="angle"`` (derived;
         accepted for a uniform interface)
-    :param position_dim: size ``k`` of the per-frame position code (default 4: a flat code with
+    :param position_dim: size ``k`` of the per-frame position code (``None``: 4, a flat code with
         room for two moving parts, the layout for an env whose geometry is not known)
     :param circle: project the position code onto the unit circle (``position_dim == 2``): the
         configuration space of a pendulum-like rotor is S¹, so a flat code must fold or tear it.
@@ -80,6 +82,11 @@ class FrameAE(WorldModel):
         (``hidden``, ``layers``, ``ensemble``, ``termination``, ...), over
         :attr:`dynamics_defaults`
     :param keypoint_temperature: initial softmax temperature of the keypoint encoder
+    :param configuration: the env's configuration space, ``"linear"`` or ``"angle"`` per
+        coordinate (``Task.configuration``), e.g. ``("linear", "angle")`` for a cart-pole: the
+        code gets one slot per coordinate (a number, or a unit 2-vector for an angle) and one
+        velocity each (:class:`~ccmbrl.models.frame_parts.ConfigurationPosition`); it sets
+        ``position_dim`` itself, and replaces ``circle`` and ``velocity`` (leave them unset)
     """
 
     #: The recipe of :func:`ccmbrl.recipes.train_model`: 15 epochs of the autoencoder, then 60
@@ -100,6 +107,8 @@ class FrameAE(WorldModel):
         }
     )
 
+    layout_keys = frozenset({"position_dim", "circle", "velocity", "configuration"})
+
     #: The inner dynamics' defaults: ReLU plans better on keypoint codes than SiLU and is cheaper,
     #: and a 64-wide reward head costs nothing in time-in-goal (docs/why-control.md §5).
     dynamics_defaults: dict[str, Any] = {"activation": "relu", "head_hidden": 64}
@@ -110,7 +119,7 @@ class FrameAE(WorldModel):
         action_dim: int,
         latent_dim: int | None = None,
         *,
-        position_dim: int = 4,
+        position_dim: int | None = None,
         circle: bool = False,
         velocity: str = "difference",
         velocity_scale: float = 4.0,
@@ -120,6 +129,7 @@ class FrameAE(WorldModel):
         downsample: int = 2,
         dynamics_kwargs: dict[str, Any] | None = None,
         keypoint_temperature: float = 10.0,
+        configuration: Sequence[str] | None = None,
     ) -> None:
         obs_shape = tuple(int(s) for s in obs_shape)
         if len(obs_shape) != 3 or obs_shape[0] < 2:
@@ -127,12 +137,24 @@ class FrameAE(WorldModel):
                 f"obs_shape={obs_shape} must be (frames >= 2, H, W): FrameAE reads the velocity "
                 "from the last two frames (use a ccmbrl pixel env with frames=2)"
             )
-        k = int(position_dim)
-        position_code = POSITION_CODES[bool(circle)](k)
-        if velocity not in VELOCITY_CODES:
-            names = " or ".join(map(repr, VELOCITY_CODES))
-            raise ValueError(f"velocity={velocity!r} is unknown: use {names}")
-        velocity_code = VELOCITY_CODES[velocity](k, velocity_scale)
+        if configuration is not None:
+            position_code = ConfigurationPosition(configuration)
+            k = position_code.dim
+            if circle or velocity != "difference" or position_dim not in (None, k):
+                raise ValueError(
+                    f"configuration={tuple(configuration)!r} sets the code itself (position_dim "
+                    f"{k}): leave position_dim, circle and velocity unset (got position_dim="
+                    f"{position_dim!r}, circle={circle!r}, velocity={velocity!r})"
+                )
+            velocity_code = ConfigurationVelocity(configuration, velocity_scale)
+            configuration = position_code.configuration
+        else:
+            k = 4 if position_dim is None else int(position_dim)
+            position_code = POSITION_CODES[bool(circle)](k)
+            if velocity not in VELOCITY_CODES:
+                names = " or ".join(map(repr, VELOCITY_CODES))
+                raise ValueError(f"velocity={velocity!r} is unknown: use {names}")
+            velocity_code = VELOCITY_CODES[velocity](k, velocity_scale)
         if velocity_code.needs_circle and not circle:
             raise ValueError(
                 f"velocity={velocity!r} needs circle=True (an angle between codes on the unit "
@@ -152,6 +174,7 @@ class FrameAE(WorldModel):
         # stored merged, so a saved model rebuilds the same inner network if the defaults move
         self.dynamics_kwargs = {**self.dynamics_defaults, **(dynamics_kwargs or {})}
         self.keypoint_temperature = float(keypoint_temperature)
+        self.configuration = configuration
         self.downsample, self.blur, self.encoder_kind = int(downsample), float(blur), encoder
         self.frame_shape = pixels.frame_shape
         self.pixels = pixels
@@ -228,6 +251,7 @@ class FrameAE(WorldModel):
             "downsample": self.downsample,
             "dynamics_kwargs": self.dynamics_kwargs,
             "keypoint_temperature": self.keypoint_temperature,
+            **({"configuration": list(self.configuration)} if self.configuration else {}),
         }
 
     # -- codes ---------------------------------------------------------------------------------

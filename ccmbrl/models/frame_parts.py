@@ -10,6 +10,9 @@ A FrameAE composes, in order:
   encoder's vector as it is, :class:`CirclePosition` puts it on the unit circle;
 - a velocity coding from :data:`VELOCITY_CODES` (``velocity``): how the latent holds the motion
   between the last two frames, :class:`DifferenceVelocity` or :class:`AngleVelocity`;
+  or, with ``configuration=``, :class:`ConfigurationPosition` and :class:`ConfigurationVelocity`
+  together: one slot per configuration coordinate of the env (a number, or a unit 2-vector for
+  an angle) and its own velocity;
 - a decoder and the inner latent dynamics (:class:`~ccmbrl.models.MLP`), kept as plain modules
   in the model.
 
@@ -19,7 +22,7 @@ Each part is chosen once, in the constructor, so FrameAE's forward paths hold no
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn
@@ -32,6 +35,8 @@ __all__ = [
     "VELOCITY_CODES",
     "AngleVelocity",
     "CirclePosition",
+    "ConfigurationPosition",
+    "ConfigurationVelocity",
     "DifferenceVelocity",
     "FlatPosition",
     "FramePixels",
@@ -247,6 +252,53 @@ class CirclePosition(nn.Module):
         return e / e.norm(dim=-1, keepdim=True).clamp(min=1e-6)
 
 
+def _check_configuration(configuration: Sequence[str]) -> tuple[str, ...]:
+    kinds = tuple(configuration)
+    bad = [kind for kind in kinds if kind not in ("angle", "linear")]
+    if not kinds or bad:
+        raise ValueError(
+            f"configuration={kinds!r} must name each configuration coordinate 'angle' or "
+            "'linear', e.g. ('linear', 'angle') for a cart-pole"
+        )
+    return kinds
+
+
+def _slots(kinds: tuple[str, ...]) -> list[tuple[str, int]]:
+    """``(kind, first code index)`` per coordinate: a linear one takes 1 entry, an angle 2."""
+    out, i = [], 0
+    for kind in kinds:
+        out.append((kind, i))
+        i += 2 if kind == "angle" else 1
+    return out
+
+
+class ConfigurationPosition(nn.Module):
+    """One slot of the code per configuration coordinate (``configuration=``): a number for a
+    ``"linear"`` one, a unit 2-vector for an ``"angle"``. The encoder's linear head can point an
+    angle slot along a difference of keypoints (a pole's tip minus its cart), so a rotor riding
+    on a translating part still gets a code on S¹.
+
+    :param configuration: ``"linear"`` / ``"angle"`` per configuration coordinate
+    """
+
+    def __init__(self, configuration: Sequence[str]) -> None:
+        super().__init__()
+        self.configuration = _check_configuration(configuration)
+        self.slots = _slots(self.configuration)
+        self.dim = sum(2 if kind == "angle" else 1 for kind in self.configuration)
+
+    def forward(self, e: torch.Tensor) -> torch.Tensor:
+        """:param e: encoder outputs ``(..., dim)``; :return: codes, angle slots on the circle"""
+        parts = []
+        for kind, i in self.slots:
+            if kind == "angle":
+                v = e[..., i : i + 2]
+                parts.append(v / v.norm(dim=-1, keepdim=True).clamp(min=1e-6))
+            else:
+                parts.append(e[..., i : i + 1])
+        return torch.cat(parts, -1)
+
+
 #: FrameAE's ``circle`` keyword → the position-code part.
 POSITION_CODES: dict[bool, type[nn.Module]] = {False: FlatPosition, True: CirclePosition}
 
@@ -353,6 +405,71 @@ class AngleVelocity(nn.Module):
         c, s = torch.cos(steps * velocity[..., 0]), torch.sin(steps * velocity[..., 0])
         x, y = e_now[..., 0], e_now[..., 1]
         return torch.stack([c * x + s * y, c * y - s * x], -1)
+
+
+class ConfigurationVelocity(nn.Module):
+    """``z = [e_t, s · v]`` with one velocity per configuration coordinate
+    (``configuration=``): the frame difference of a linear slot, the signed angle turned by an
+    angle slot — the state's own coordinates, whatever the mix.
+
+    :param configuration: ``"linear"`` / ``"angle"`` per configuration coordinate
+    :param scale: ``s``, the velocity's scale in the latent (> 0)
+    """
+
+    needs_circle = False
+    latent_rule = "the configuration's code size + one velocity per coordinate"
+
+    def __init__(self, configuration: Sequence[str], scale: float) -> None:
+        super().__init__()
+        self.configuration = _check_configuration(configuration)
+        self.slots = _slots(self.configuration)
+        self.dim = sum(2 if kind == "angle" else 1 for kind in self.configuration)
+        self.scale = _check_scale(scale)
+        self.size = len(self.configuration)
+
+    def forward(self, e_prev: torch.Tensor, e_now: torch.Tensor) -> torch.Tensor:
+        """The latent of two consecutive codes.
+
+        :param e_prev: codes of the earlier frame ``(..., dim)``
+        :param e_now: codes of the current frame ``(..., dim)``
+        :return: latents ``(..., dim + coordinates)``
+        """
+        vel = []
+        for kind, i in self.slots:
+            if kind == "angle":
+                p, q = e_prev[..., i : i + 2], e_now[..., i : i + 2]
+                cross = p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]
+                vel.append(torch.atan2(cross, (p * q).sum(-1)).unsqueeze(-1))
+            else:
+                vel.append(e_now[..., i : i + 1] - e_prev[..., i : i + 1])
+        return torch.cat([e_now, self.scale * torch.cat(vel, -1)], -1)
+
+    def split(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The position code and the unscaled per-coordinate velocities.
+
+        :param z: latents
+        :return: ``(e_now (..., dim), velocity (..., coordinates))``
+        """
+        return z[..., : self.dim], z[..., self.dim :] / self.scale
+
+    def earlier(self, e_now: torch.Tensor, velocity: torch.Tensor, steps: int) -> torch.Tensor:
+        """The code ``steps`` frames back: linear slots moved back, angle slots turned back.
+
+        :param e_now: current codes ``(..., dim)``
+        :param velocity: unscaled velocities ``(..., coordinates)``
+        :param steps: frames back
+        :return: codes ``(..., dim)``
+        """
+        parts = []
+        for j, (kind, i) in enumerate(self.slots):
+            v = velocity[..., j]
+            if kind == "angle":
+                c, s = torch.cos(steps * v), torch.sin(steps * v)
+                x, y = e_now[..., i], e_now[..., i + 1]
+                parts.append(torch.stack([c * x + s * y, c * y - s * x], -1))
+            else:
+                parts.append(e_now[..., i : i + 1] - steps * v.unsqueeze(-1))
+        return torch.cat(parts, -1)
 
 
 #: FrameAE's ``velocity`` keyword → the velocity-coding part.
