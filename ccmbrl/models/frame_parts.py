@@ -304,6 +304,19 @@ POSITION_CODES: dict[bool, type[nn.Module]] = {False: FlatPosition, True: Circle
 
 
 # -- velocity codings ------------------------------------------------------------------------------
+def _turn(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """The signed angle ``(..., 1)`` from unit 2-vectors ``p`` to ``q`` (``(..., 2)``)."""
+    cross = p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]
+    return torch.atan2(cross, (p * q).sum(-1)).unsqueeze(-1)
+
+
+def _turn_back(e: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Unit 2-vectors ``e`` (``(..., 2)``) turned back by ``angle`` (``(...)``)."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    x, y = e[..., 0], e[..., 1]
+    return torch.stack([c * x + s * y, c * y - s * x], -1)
+
+
 def _check_scale(scale: float) -> float:
     if not float(scale) > 0:
         raise ValueError(f"velocity_scale={scale!r} must be > 0")
@@ -382,9 +395,7 @@ class AngleVelocity(nn.Module):
         :param e_now: codes of the current frame ``(..., 2)``
         :return: latents ``(..., 3)``
         """
-        cross = e_prev[..., 0] * e_now[..., 1] - e_prev[..., 1] * e_now[..., 0]
-        turn = torch.atan2(cross, (e_prev * e_now).sum(-1)).unsqueeze(-1)
-        return torch.cat([e_now, self.scale * turn], -1)
+        return torch.cat([e_now, self.scale * _turn(e_prev, e_now)], -1)
 
     def split(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The position code and the unscaled angle turned per frame.
@@ -402,9 +413,7 @@ class AngleVelocity(nn.Module):
         :param steps: frames back
         :return: codes ``(..., 2)``
         """
-        c, s = torch.cos(steps * velocity[..., 0]), torch.sin(steps * velocity[..., 0])
-        x, y = e_now[..., 0], e_now[..., 1]
-        return torch.stack([c * x + s * y, c * y - s * x], -1)
+        return _turn_back(e_now, steps * velocity[..., 0])
 
 
 class ConfigurationVelocity(nn.Module):
@@ -437,9 +446,7 @@ class ConfigurationVelocity(nn.Module):
         vel = []
         for kind, i in self.slots:
             if kind == "angle":
-                p, q = e_prev[..., i : i + 2], e_now[..., i : i + 2]
-                cross = p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]
-                vel.append(torch.atan2(cross, (p * q).sum(-1)).unsqueeze(-1))
+                vel.append(_turn(e_prev[..., i : i + 2], e_now[..., i : i + 2]))
             else:
                 vel.append(e_now[..., i : i + 1] - e_prev[..., i : i + 1])
         return torch.cat([e_now, self.scale * torch.cat(vel, -1)], -1)
@@ -464,9 +471,7 @@ class ConfigurationVelocity(nn.Module):
         for j, (kind, i) in enumerate(self.slots):
             v = velocity[..., j]
             if kind == "angle":
-                c, s = torch.cos(steps * v), torch.sin(steps * v)
-                x, y = e_now[..., i], e_now[..., i + 1]
-                parts.append(torch.stack([c * x + s * y, c * y - s * x], -1))
+                parts.append(_turn_back(e_now[..., i : i + 2], steps * v))
             else:
                 parts.append(e_now[..., i : i + 1] - steps * v.unsqueeze(-1))
         return torch.cat(parts, -1)
