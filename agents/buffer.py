@@ -22,16 +22,17 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
 from ccmbrl._atomic import OwnerLock, remove_stale_leftovers
 from ccmbrl.data import TransitionDataset
+from ccmbrl.training import check_dataset_env
 
 __all__ = [
     "add_dataset",
     "as_dataset",
-    "attach_replay_buffer",
+    "buffer_folder",
+    "check_buffer_dataset",
     "make_replay_buffer",
     "remove_buffer_folder",
     "setup_buffer",
     "step_transitions",
-    "store_transitions",
     "transitions",
 ]
 
@@ -289,52 +290,51 @@ def setup_buffer(
     return buffer, folder, cleanup
 
 
-def attach_replay_buffer(agent: Any) -> None:
-    """Give the agent its replay buffer (:func:`setup_buffer`), seeded with its ``dataset``.
+def buffer_folder(path: Any, what: str) -> Path:
+    """The folder ``save_replay_buffer`` / ``load_replay_buffer`` take, checked.
 
-    :param agent: the agent (``replay_buffer``, ``_buffer_dir`` and ``_buffer_cleanup`` are set;
-        ``_seed_dataset`` is dropped once copied in)
+    :param path: the argument given
+    :param what: the method's name, for the message
+    :return: the folder's path
     """
-    agent.replay_buffer, agent._buffer_dir, agent._buffer_cleanup = setup_buffer(
-        agent,
-        agent.buffer_size,
-        agent.batch_size,
-        agent._seed_dataset,
-        agent.observation_space,
-        agent.action_space,
-    )
-    agent._seed_dataset = None
-
-
-def store_transitions(
-    agent: Any,
-    actions: np.ndarray,
-    new_obs: np.ndarray,
-    rewards: np.ndarray,
-    dones: np.ndarray,
-    infos: list,
-) -> None:
-    """Add one VecEnv step to the agent's replay buffer and move its ``_last_obs`` on.
-
-    :param agent: the agent (its ``replay_buffer``, spaces, ``_last_obs`` and
-        ``_last_episode_starts`` are used and updated)
-    :param actions: the actions taken
-    :param new_obs: what ``step`` returned
-    :param rewards: rewards ``(n_envs,)``
-    :param dones: episode ends ``(n_envs,)``
-    :param infos: the step's infos
-    """
-    agent.replay_buffer.extend(
-        step_transitions(
-            agent.observation_space,
-            agent.action_space,
-            agent._last_obs,
-            actions,
-            new_obs,
-            rewards,
-            dones,
-            infos,
+    if hasattr(path, "read") or hasattr(path, "write"):
+        raise TypeError(
+            f"MPCAgent.{what} takes a folder path, not the file object {path!r}: the replay "
+            "buffer is a TransitionDataset folder (raw arrays and a JSON header, no pickle)"
         )
-    )
-    agent._last_obs = new_obs
-    agent._last_episode_starts = dones
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"MPCAgent.{what}(path={path!r}): pass a folder path (a str or Path)")
+    return Path(path)
+
+
+def check_buffer_dataset(
+    dataset: TransitionDataset,
+    source: Path,
+    observation_space: spaces.Space,
+    action_space: spaces.Space,
+    buffer_size: int,
+    base_env_id: str | None,
+) -> None:
+    """Refuse a saved replay buffer of another env, other spaces, or too many transitions.
+
+    :param dataset: the buffer read back (``TransitionDataset.load``)
+    :param source: its folder, for the messages
+    :param observation_space: the agent's observation space
+    :param action_space: the agent's action space
+    :param buffer_size: the agent's capacity
+    :param base_env_id: the agent's base env, or ``None`` (not checked)
+    """
+    if base_env_id is not None:
+        check_dataset_env(dataset, base_env_id)
+    if dataset.observation_space != observation_space or dataset.action_space != action_space:
+        raise ValueError(
+            f"the replay buffer at {str(source)!r} has observation space "
+            f"{dataset.observation_space} and action space {dataset.action_space}, but the agent "
+            f"has {observation_space} and {action_space}: load the buffer saved with this agent"
+        )
+    if len(dataset) > buffer_size:
+        raise ValueError(
+            f"the replay buffer at {str(source)!r} holds {len(dataset)} transitions, more than "
+            f"buffer_size={buffer_size}: load the agent with "
+            f"MPCAgent.load(path, buffer_size={len(dataset)})"
+        )

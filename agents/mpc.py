@@ -1,52 +1,141 @@
 """MPCAgent: model-based RL (world model refitted on a replay buffer + MPC) as an SB3 algorithm.
 
 The class keeps SB3's protocol (``__init__``, ``_setup_model``, ``learn``, ``train``, ``save`` /
-``load``); how its pieces are built from the arguments and the env is in
-:mod:`ccmbrl.agents._setup`, its replay buffer in :mod:`ccmbrl.agents.buffer`, its logger's
-records in :mod:`ccmbrl.agents._logging` and its zips in :mod:`ccmbrl.agents._io`.
+``load``) and builds, saves and restores itself. It asks its helpers for values: the checks of
+its arguments (:mod:`ccmbrl.agents._arguments`), its env's facts and goal
+(:mod:`ccmbrl.agents.facts`), the zip (:class:`~ccmbrl.agents.archive.AgentArchive`), the
+replay buffer's storage (:mod:`ccmbrl.agents.buffer`) and its logger's records
+(:mod:`ccmbrl.agents._logging`).
 """
 
 from __future__ import annotations
 
+import collections
 import numbers
 import os
 import warnings
 from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
 
+import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import recursive_getattr, recursive_setattr
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import check_for_correct_spaces
 from torchrl.data import TensorDictReplayBuffer
 
-from ccmbrl.agents._io import load_agent, load_buffer, save_agent, save_buffer, set_env_checked
+from ccmbrl.agents._arguments import check_arguments, resolve_policy, with_controllability
 from ccmbrl.agents._logging import (
     ReturnProgressBarCallback,
     dump_logs,
     last_losses,
     warn_if_never_trained,
 )
-from ccmbrl.agents._setup import (
-    check_arguments,
-    check_spaces,
-    resolve_policy,
-    setup_model,
-    with_controllability,
+from ccmbrl.agents.archive import WORLD_MODEL_MEMBER, AgentArchive
+from ccmbrl.agents.buffer import (
+    as_dataset,
+    buffer_folder,
+    check_buffer_dataset,
+    setup_buffer,
+    step_transitions,
 )
-from ccmbrl.agents.buffer import as_dataset, store_transitions
 from ccmbrl.agents.exploration import ColoredActionSampler, check_exploration_beta
+from ccmbrl.agents.facts import EnvFacts, check_env_id, check_spaces, env_facts, goal_view
 from ccmbrl.agents.policy import MPCPolicy
 from ccmbrl.data import TransitionDataset
+from ccmbrl.models import MODELS, default_model_name
 from ccmbrl.models.base import WorldModel
+from ccmbrl.planning import DEFAULT_HORIZON
 from ccmbrl.recipes import train_model
+from ccmbrl.tasks import TASKS
+from ccmbrl.training import check_dataset_env
 
 SelfMPCAgent = TypeVar("SelfMPCAgent", bound="MPCAgent")
 
 #: The first refit waits for this many transitions (one transition has no spread to normalise by).
 MIN_FIT_TRANSITIONS = 2
+
+#: ``MPCAgent.__init__`` arguments restored from a zip, and the attribute holding each.
+CONSTRUCTOR_ATTRIBUTES = {
+    "beta": "beta",
+    "planner": "planner",
+    "horizon": "horizon",
+    "planner_kwargs": "planner_kwargs",
+    "objective": "objective",
+    "cost_Q": "cost_Q",
+    "cost_R": "cost_R",
+    "goal_state": "goal_state",
+    "learning_rate": "learning_rate",
+    "learning_starts": "learning_starts",
+    "exploration_beta": "exploration_beta",
+    "train_freq": "train_freq",
+    "n_epochs": "n_epochs",
+    "batch_size": "batch_size",
+    "buffer_size": "buffer_size",
+    "policy_kwargs": "policy_kwargs",
+    "stats_window_size": "_stats_window_size",
+    "tensorboard_log": "tensorboard_log",
+    "verbose": "verbose",
+    "seed": "seed",
+}
+#: Non-negative integer counters restored after construction.
+_COUNTERS = ("num_timesteps", "_total_timesteps", "_num_timesteps_at_start", "_episode_num")
+#: Other attributes restored after construction (checked where they are restored).
+_STATE = {
+    *_COUNTERS,
+    "_n_updates",
+    "_last_fit_timestep",
+    "_current_progress_remaining",
+    "start_time",
+    "ep_info_buffer",
+    "ep_success_buffer",
+    "_last_obs",
+    "_last_episode_starts",
+    "_last_original_obs",
+    "world_model_config",
+    "goal_obs",
+    "base_env_id",
+    "n_envs",
+}
+#: Every name ``load`` accepts as an override (``custom_objects`` or keyword arguments).
+_OVERRIDABLE = {
+    *CONSTRUCTOR_ATTRIBUTES,
+    *CONSTRUCTOR_ATTRIBUTES.values(),
+    *_STATE,
+    "plugins",
+    "world_model_class",
+    "policy_class",
+    "observation_space",
+    "action_space",
+}
+#: Attributes :meth:`MPCAgent.save` leaves out of ``data`` (SB3's own ``save`` keeps them):
+#: ``lr_schedule`` is rebuilt from ``learning_rate``, the world model's class and config are in
+#: the zip's ``world_model.pt``.
+_NOT_IN_DATA = {"lr_schedule", "world_model_class", "world_model_config"}
+#: Pickled entries of old zips a load without unpickling drops: rebuilt, or reset before learning.
+_DROPPABLE = {
+    "policy_class",
+    "lr_schedule",
+    "_last_obs",
+    "_last_episode_starts",
+    "_last_original_obs",
+    "ep_info_buffer",
+    "ep_success_buffer",
+}
+
+
+def _whole(value: Any, name: str, label: str, low: int = 0) -> int:
+    """A saved whole number, checked (the message names the zip and the value)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+        raise ValueError(
+            f"{label}: {name}={value!r} must be a whole number >= {low}: the file is damaged or "
+            "was edited; use an intact file written by MPCAgent.save"
+        )
+    return int(value)
 
 
 class MPCAgent(BaseAlgorithm):
@@ -194,9 +283,135 @@ class MPCAgent(BaseAlgorithm):
 
     # -- setup ---------------------------------------------------------------------------------
     def _setup_model(self) -> None:
-        """Build the world model, the policy (planner + cost) and the replay buffer
-        (:func:`ccmbrl.agents._setup.setup_model`)."""
-        setup_model(self)
+        """Build the world model, the policy (planner + cost, planned once so an action space
+        the planner cannot handle fails here) and the replay buffer.
+
+        The training arguments left at ``None`` follow the first stage of the model's recipe
+        (:meth:`~ccmbrl.models.WorldModel.recipe_stages`); the base env, the horizon and, for the
+        quadratic objective, the goal come from the env (:func:`~ccmbrl.agents.facts.env_facts`,
+        :func:`~ccmbrl.agents.facts.goal_view`) unless a load restored them.
+        """
+        self.set_random_seed(self.seed)
+        facts = None
+        if self.base_env_id is None and self.env is not None:
+            facts = env_facts(self.env, self.horizon)
+            self.base_env_id, self.horizon = facts.base_env_id, facts.horizon
+        model = self._build_world_model(facts)
+        first = model.recipe_stages()[0]
+        if self.learning_rate is None:
+            self.learning_rate = first.lr
+        self.n_epochs = first.epochs if self.n_epochs is None else self.n_epochs
+        self.batch_size = first.batch_size if self.batch_size is None else self.batch_size
+        self._setup_lr_schedule()
+        need_goal = self.objective == "quadratic" or (
+            self.objective == "auto" and not model.has_reward
+        )
+        if (self.base_env_id is None or (need_goal and self.goal_obs is None)) and self.env is None:
+            raise ValueError("MPCAgent needs an env to read its task facts: pass env=...")
+        if need_goal and self.goal_obs is None:
+            goal = goal_view(
+                self.env, self.goal_state, seed=self.seed, obs_dtype=self.observation_space.dtype
+            )
+            self.goal_state, self.goal_obs = goal.state, goal.obs
+            if goal.moved_env:
+                self._last_obs = None  # the training env itself was moved: reset before learning
+        self.policy = self.policy_class(
+            self.observation_space,
+            self.action_space,
+            self.lr_schedule,
+            world_model=model,
+            planner=self.planner,
+            horizon=self.horizon if self.horizon is not None else DEFAULT_HORIZON,
+            planner_kwargs=self.planner_kwargs,
+            cost_Q=self.cost_Q,
+            cost_R=self.cost_R,
+            goal_obs=self.goal_obs,
+            seed=self.seed,
+            objective=self.objective,
+        )
+        self.policy = self.policy.to(self.device)
+        self.policy.check_can_plan()
+        if self._seed_dataset is not None:  # e.g. MountainCar data handed to an Acrobot agent
+            check_dataset_env(self._seed_dataset, self.base_env_id)
+        self._attach_replay_buffer(self._seed_dataset)
+        self._seed_dataset = None
+
+    def _build_world_model(self, facts: EnvFacts | None) -> WorldModel:
+        """The world model: the given instance (a loaded zip's included), one rebuilt from
+        ``world_model_config`` (a zip of format 2), or a new one for the spaces with the task's
+        defaults and ``policy_kwargs``; ``world_model_class`` and ``world_model_config`` follow
+        it.
+
+        :param facts: the env's facts, when this setup read them
+        :return: the world model
+        """
+        if self.world_model_class is None:
+            name = (
+                default_model_name(self.observation_space) if facts is None else facts.default_model
+            )
+            self.world_model_class = MODELS[name]
+        if self._world_model_init is not None:
+            model, self._world_model_init = self._world_model_init, None
+        elif self.world_model_config is not None:
+            model = self.world_model_class(**self.world_model_config)
+        else:
+            task = facts.task if facts is not None else TASKS.get(self.base_env_id or "")
+            # the task's facts (termination, latent topology), then the user's arguments
+            kwargs = {**self.world_model_class.task_defaults(task), **self.policy_kwargs}
+            model = self.world_model_class.for_spaces(
+                self.observation_space, self.action_space, **kwargs
+            )
+        self.world_model_config = model.config()
+        return model
+
+    def _attach_replay_buffer(self, dataset: TransitionDataset | None) -> None:
+        """A new, memory-mapped replay buffer (seeded with ``dataset``) in place of the old one.
+
+        :param dataset: transitions to copy in first, or ``None``
+        """
+        previous = getattr(self, "_buffer_cleanup", None)
+        self.replay_buffer, self._buffer_dir, self._buffer_cleanup = setup_buffer(
+            self,
+            self.buffer_size,
+            self.batch_size,
+            dataset,
+            self.observation_space,
+            self.action_space,
+        )
+        if previous is not None:
+            previous()  # the previous buffer's memmap folder
+
+    def _store_step(
+        self,
+        actions: np.ndarray,
+        new_obs: np.ndarray,
+        rewards: np.ndarray,
+        dones: np.ndarray,
+        infos: list,
+    ) -> None:
+        """Add one VecEnv step to the replay buffer (each finished episode with its true last
+        observation) and move ``_last_obs`` on.
+
+        :param actions: the actions taken
+        :param new_obs: what ``step`` returned
+        :param rewards: rewards ``(n_envs,)``
+        :param dones: episode ends ``(n_envs,)``
+        :param infos: the step's infos
+        """
+        self.replay_buffer.extend(
+            step_transitions(
+                self.observation_space,
+                self.action_space,
+                self._last_obs,
+                actions,
+                new_obs,
+                rewards,
+                dones,
+                infos,
+            )
+        )
+        self._last_obs = new_obs
+        self._last_episode_starts = dones
 
     def buffer_dataset(self) -> TransitionDataset:
         """The replay buffer's content as a ``TransitionDataset`` (memory-mapped views, no copy).
@@ -210,7 +425,7 @@ class MPCAgent(BaseAlgorithm):
     # -- properties ----------------------------------------------------------------------------
     @property
     def world_model(self) -> WorldModel:
-        """The policy's world model (saved in ``policy.pth``)."""
+        """The policy's world model (saved as the zip's ``world_model.pt``)."""
         return self.policy.world_model
 
     def _excluded_save_params(self) -> list[str]:
@@ -363,7 +578,7 @@ class MPCAgent(BaseAlgorithm):
             # the step is stored before the callbacks run, so a CheckpointCallback zip and
             # buffer at num_timesteps=n hold the n transitions taken so far (resumable as is)
             self._update_info_buffer(infos, dones)
-            store_transitions(self, actions, new_obs, rewards, dones, infos)
+            self._store_step(actions, new_obs, rewards, dones, infos)
             self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
             for done in dones:
                 if done:
@@ -389,26 +604,56 @@ class MPCAgent(BaseAlgorithm):
         :param env: the new env; its base env (e.g. ``Pendulum-v1``) must be the agent's
         :param force_reset: reset it before the next ``learn``
         """
-        set_env_checked(self, super().set_env, env, force_reset)
+        spaces_of = (getattr(env, "observation_space", None), getattr(env, "action_space", None))
+        if spaces_of == (self.observation_space, self.action_space):  # else SB3's message below
+            check_env_id(self.base_env_id, env, "set_env to")
+        try:
+            super().set_env(env, force_reset=force_reset)
+        except (ValueError, AssertionError) as err:
+            raise ValueError(
+                f"{err}. This MPCAgent was built for observation space {self.observation_space} "
+                f"and action space {self.action_space}: pass an env with exactly these spaces"
+            ) from err
 
     def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
         """Save the agent to SB3's zip layout, atomically, with no pickles in it.
 
         The members are SB3's (``data``, ``policy.pth``, ``pytorch_variables.pth``,
-        ``_stable_baselines3_version``, ``system_info.txt``), but ``data`` holds a JSON form of
-        every attribute SB3 would pickle (spaces, arrays, the world-model class, plugins,
-        episode statistics) and the world model is its JSON ``world_model_config`` plus its
-        weights in ``policy.pth``. An attribute with no JSON form (a custom plugin, a learning
-        rate schedule, an unregistered world-model class) raises a ``ValueError`` naming it and
-        the fix (e.g. ``exclude=["plugins"]`` here and ``plugins=...`` at :meth:`load`). A
-        crash mid-save leaves the previous file intact. The replay buffer is saved apart, by
-        :meth:`save_replay_buffer`.
+        ``_stable_baselines3_version``, ``system_info.txt``) plus ``world_model.pt``, the world
+        model in its own checkpoint format (:meth:`WorldModel.save
+        <ccmbrl.models.WorldModel.save>`); ``data`` holds a JSON form of every attribute SB3
+        would pickle (spaces, arrays, plugins by their ``config()``, episode statistics) and
+        ``policy.pth`` the rest of the policy's state (see
+        :class:`~ccmbrl.agents.archive.AgentArchive`). An attribute with no JSON form (an
+        unregistered plugin, a learning rate schedule, an unregistered world-model class)
+        raises a ``ValueError`` naming it and the fix (e.g. ``exclude=["plugins"]`` here and
+        ``plugins=...`` at :meth:`load`). A crash mid-save leaves the previous file intact. The
+        replay buffer is saved apart, by :meth:`save_replay_buffer`.
 
         :param path: destination (``.zip`` added when there is no suffix) or a file object
         :param exclude: attribute names to leave out, in addition to the default ones
         :param include: attribute names to save even though they are excluded by default
         """
-        save_agent(self, path, exclude, include)
+        self._archive(exclude, include).write(path)
+
+    def _archive(self, exclude: Any = None, include: Any = None) -> AgentArchive:
+        """What :meth:`save` writes: the attributes SB3's ``save`` would keep, the policy's
+        state and its world model.
+
+        :param exclude: attribute names to leave out, in addition to the default ones
+        :param include: attribute names to save even though they are excluded by default
+        :return: the archive
+        """
+        excluded = set(exclude or []) | set(self._excluded_save_params()) | _NOT_IN_DATA
+        excluded -= set(include or [])
+        state_dicts, torch_vars = self._get_torch_save_params()
+        excluded |= {name.split(".")[0] for name in [*state_dicts, *(torch_vars or [])]}
+        return AgentArchive(
+            attributes={k: v for k, v in self.__dict__.items() if k not in excluded},
+            policy_state=self.get_parameters()["policy"],
+            world_model=self.policy.world_model,
+            variables={name: recursive_getattr(self, name) for name in torch_vars or []},
+        )
 
     @classmethod
     def load(  # type: ignore[override]
@@ -426,13 +671,16 @@ class MPCAgent(BaseAlgorithm):
     ) -> SelfMPCAgent:
         """Load an agent saved with :meth:`save`; by default nothing in the file is unpickled.
 
-        The agent is rebuilt from the zip's JSON ``data`` and its ``.pth`` members read with
-        ``torch.load(weights_only=True)``, through the constructor, so its saved arguments pass
-        the checks a new agent's do; counters (``num_timesteps``, refits), episode statistics and
-        weights are restored, so ``learn(..., reset_num_timesteps=False)`` resumes (load the
-        replay buffer with :meth:`load_replay_buffer`). The zip is checked first (CRC of every
-        member, the members an agent needs), and an env of another base env than the agent's is
-        refused, even with identical spaces.
+        The agent is rebuilt from the zip's JSON ``data``, its ``.pth`` members read with
+        ``torch.load(weights_only=True)`` and its world model read with
+        :meth:`WorldModel.load <ccmbrl.models.WorldModel.load>` (weights only, checksum
+        verified), through the constructor, so its saved arguments pass the checks a new
+        agent's do; zips of the previous layout (format 2: the world model's config in ``data``,
+        its weights in ``policy.pth``) load too. Counters (``num_timesteps``, refits), episode
+        statistics and weights are restored, so ``learn(..., reset_num_timesteps=False)``
+        resumes (load the replay buffer with :meth:`load_replay_buffer`). The zip is checked
+        first (CRC of every member, the members an agent needs), and an env of another base env
+        than the agent's is refused, even with identical spaces.
 
         .. warning:: A zip written by SB3's own ``save`` (or by an older ccmbrl for an agent with
            a custom plugin or schedule) holds cloudpickled entries; unpickling a file can run code
@@ -463,17 +711,191 @@ class MPCAgent(BaseAlgorithm):
                 DeprecationWarning,
                 stacklevel=2,
             )
-        return load_agent(
-            cls,
+        overrides = {**(custom_objects or {}), **kwargs}
+        archive = AgentArchive.read(
             path,
-            env=env,
-            device=device,
-            custom_objects=custom_objects,
-            print_system_info=print_system_info,
-            force_reset=force_reset,
             allow_pickle=allow_pickle,
+            skip=set(overrides) - {"policy_kwargs"},  # compared with the saved one below
+            droppable=_DROPPABLE,
+            print_system_info=print_system_info,
+        )
+        label = archive.label
+        unknown = sorted(set(overrides) - _OVERRIDABLE)
+        if unknown:
+            raise ValueError(
+                f"MPCAgent.load got {unknown}, which are not MPCAgent arguments or saved "
+                f"attributes: pass only names such as {sorted(CONSTRUCTOR_ATTRIBUTES)[:6]} ..."
+            )
+        saved_kwargs = archive.attributes.get("policy_kwargs")
+        if "policy_kwargs" in kwargs and kwargs["policy_kwargs"] != saved_kwargs:
+            raise ValueError(  # as SB3's load: the world model is rebuilt from the zip
+                f"policy_kwargs={kwargs['policy_kwargs']!r} differs from the saved "
+                f"{saved_kwargs!r}: the world model is rebuilt from the zip, so drop it"
+            )
+        replaced = sorted({"world_model_class", "world_model_config"} & set(overrides))
+        if archive.world_model is not None and replaced:
+            raise ValueError(
+                f"{label} holds its world model as {WORLD_MODEL_MEMBER} (class, config and "
+                f"weights), so {replaced} cannot replace it: drop them from MPCAgent.load"
+            )
+        saved = {
+            **archive.attributes,
+            **{CONSTRUCTOR_ATTRIBUTES.get(k, k): v for k, v in overrides.items()},
+        }
+        try:
+            return cls._from_archive(archive, saved, env, device, force_reset)
+        except ValueError as err:
+            if "spaces do not match" not in str(err):
+                raise
+            raise ValueError(
+                f"cannot load {label} onto this env: {err}. Pass an env with the spaces the "
+                "agent was trained on (same pixel env id, size and frames), or env=None to "
+                "predict only"
+            ) from err
+
+    @classmethod
+    def _from_archive(
+        cls: type[SelfMPCAgent],
+        archive: AgentArchive,
+        saved: dict[str, Any],
+        env: GymEnv | None,
+        device: torch.device | str,
+        force_reset: bool,
+    ) -> SelfMPCAgent:
+        """The agent a zip describes, built through the constructor (its argument checks).
+
+        :param archive: the zip read (its world model and weights)
+        :param saved: its attributes, the caller's replacements applied
+        :param env: env to run on, or ``None``
+        :param device: torch device
+        :param force_reset: reset the env before the next ``learn``
+        :return: the agent, weights and counters restored
+        """
+        label = archive.label
+        if "observation_space" not in saved or "action_space" not in saved:
+            raise ValueError(f"{label} lacks the observation and action spaces: use MPCAgent.save")
+        obs_space, act_space = saved["observation_space"], saved["action_space"]
+        if not (isinstance(obs_space, gym.Space) and isinstance(act_space, gym.Space)):
+            raise ValueError(f"{label}: its observation or action space is not a space")
+        check_spaces(obs_space, act_space)
+        base_id = saved.get("base_env_id")
+        if base_id is not None and not isinstance(base_id, str):
+            raise ValueError(
+                f"{label}: base_env_id={base_id!r} is not a Gymnasium id (a str such as "
+                "'Pendulum-v1'): the file is damaged or was edited"
+            )
+        if env is not None:
+            verbose = saved.get("verbose", 0)
+            env = cls._wrap_env(env, verbose if isinstance(verbose, int) else 0)
+            check_for_correct_spaces(env, obs_space, act_space)
+            check_env_id(base_id, env, f"load {label} onto")
+        kwargs = {arg: saved[attr] for arg, attr in CONSTRUCTOR_ATTRIBUTES.items() if attr in saved}
+        if isinstance(kwargs.get("policy_kwargs"), dict):
+            kwargs["policy_kwargs"] = dict(kwargs["policy_kwargs"])
+            kwargs["policy_kwargs"].pop("device", None)  # as SB3's load: the device is the caller's
+        world_model: Any = archive.world_model
+        if world_model is None:  # format 2 and older: rebuilt from world_model_config
+            world_model = saved.get("world_model_class")
+            if world_model is not None and not (
+                isinstance(world_model, type) and issubclass(world_model, WorldModel)
+            ):
+                raise ValueError(
+                    f"{label}: world_model_class={world_model!r} is not a WorldModel class"
+                )
+        agent = cls(
+            world_model if world_model is not None else "auto",
+            env,
+            device=device,
+            _init_setup_model=False,
             **kwargs,
         )
+        policy_class = saved.get("policy_class", "MPCPolicy")
+        if isinstance(policy_class, type) and issubclass(policy_class, MPCPolicy):
+            agent.policy_class = policy_class  # a custom policy class, unpickled on request
+        elif policy_class != "MPCPolicy":
+            raise ValueError(f"{label}: policy_class={policy_class!r} is not MPCPolicy")
+        if "plugins" in saved:
+            if not isinstance(saved["plugins"], (list, tuple)):
+                raise ValueError(f"{label}: plugins={saved['plugins']!r} is not a list of plugins")
+            agent.plugins = list(saved["plugins"])
+        if env is None:
+            agent.observation_space, agent.action_space = obs_space, act_space
+            if "n_envs" in saved:
+                agent.n_envs = _whole(saved["n_envs"], "n_envs", label, low=1)
+        agent.base_env_id = base_id
+        agent._restore(saved, label, keep_last_obs=env is None or not force_reset)
+        agent._setup_model()
+        for name, value in archive.variables.items():
+            if value is not None:  # SB3's extra tensors (none for MPCAgent so far)
+                recursive_setattr(agent, f"{name}.data", value.data)
+        try:
+            agent.set_parameters(archive.parameters(), exact_match=True, device=device)
+        except (RuntimeError, ValueError, KeyError) as e:
+            first = str(e).strip().splitlines()[0][:300] if str(e).strip() else type(e).__name__
+            raise ValueError(
+                f"{label}: the saved weights do not fit the agent it describes ({first}): the "
+                "file is damaged or from another version"
+            ) from None
+        return agent
+
+    def _restore(self, saved: dict[str, Any], label: str, keep_last_obs: bool) -> None:
+        """Set a zip's counters, episode statistics and facts, each checked, before setup.
+
+        :param saved: the zip's attributes
+        :param label: the zip, for messages
+        :param keep_last_obs: also restore the last observations (no env reset is coming)
+        """
+        for name in _COUNTERS:
+            if name in saved:
+                setattr(self, name, _whole(saved[name], name, label))
+        if "_n_updates" in saved:
+            self._n_updates = _whole(saved["_n_updates"], "_n_updates", label)
+        last_fit = saved.get("_last_fit_timestep")
+        if last_fit is not None:
+            last_fit = _whole(last_fit, "_last_fit_timestep", label)
+        self._last_fit_timestep = last_fit
+        progress = saved.get("_current_progress_remaining", 1.0)
+        if not (isinstance(progress, numbers.Real) and 0.0 <= float(progress) <= 1.0):
+            raise ValueError(f"{label}: _current_progress_remaining={progress!r} is not in [0, 1]")
+        self._current_progress_remaining = float(progress)
+        if isinstance(saved.get("start_time"), numbers.Real):
+            self.start_time = saved["start_time"]
+        window = self._stats_window_size
+        for name in ("ep_info_buffer", "ep_success_buffer"):
+            kept = saved.get(name)  # recreated when absent (zips of format 1)
+            if not isinstance(kept, collections.deque):
+                kept = collections.deque(maxlen=window)
+            setattr(self, name, collections.deque(kept, maxlen=window))
+        config = saved.get("world_model_config")
+        if config is not None and not isinstance(config, dict):
+            raise ValueError(f"{label}: world_model_config={config!r} is not a JSON object")
+        self.world_model_config = config
+        goal_obs = saved.get("goal_obs")
+        if goal_obs is not None and not isinstance(goal_obs, np.ndarray):
+            raise ValueError(f"{label}: goal_obs is not an array of the observation space's shape")
+        self.goal_obs = goal_obs
+        if keep_last_obs:
+            for name in ("_last_obs", "_last_episode_starts", "_last_original_obs"):
+                value = saved.get(name)
+                setattr(self, name, value if isinstance(value, np.ndarray) else None)
+
+    def set_parameters(
+        self,
+        load_path_or_dict: Any,
+        exact_match: bool = True,
+        device: torch.device | str = "auto",
+    ) -> None:
+        """SB3's ``set_parameters``; a zip path is read as :meth:`load` reads it (weights only,
+        the world model from its ``world_model.pt``), never unpickled.
+
+        :param load_path_or_dict: a zip written by :meth:`save` (path or file object), or
+            ``{"policy": state dict}`` as :meth:`get_parameters` returns
+        :param exact_match: every saved tensor must fit and every weight be set
+        :param device: torch device of the loaded tensors
+        """
+        if not isinstance(load_path_or_dict, dict):
+            load_path_or_dict = AgentArchive.read(load_path_or_dict).parameters()
+        super().set_parameters(load_path_or_dict, exact_match=exact_match, device=device)
 
     # -- replay buffer (SB3's off-policy resume contract) --------------------------------------
     def save_replay_buffer(self, path: str | os.PathLike) -> None:
@@ -486,7 +908,10 @@ class MPCAgent(BaseAlgorithm):
 
         :param path: the folder to write (an existing dataset there is replaced)
         """
-        save_buffer(self, path)
+        target = buffer_folder(path, "save_replay_buffer")
+        if self.replay_buffer is None:
+            raise ValueError("the agent has no replay buffer yet: build it with an env first")
+        self.buffer_dataset().save(target)
 
     def load_replay_buffer(self, path: str | os.PathLike, truncate_last_traj: bool = True) -> None:
         """Replace the replay buffer by one holding the transitions saved at ``path``.
@@ -499,4 +924,14 @@ class MPCAgent(BaseAlgorithm):
         :param truncate_last_traj: accepted for SB3's signature; unused (it concerns
             ``HerReplayBuffer`` only)
         """
-        load_buffer(self, path)
+        source = buffer_folder(path, "load_replay_buffer")
+        dataset = TransitionDataset.load(source)
+        check_buffer_dataset(
+            dataset,
+            source,
+            self.observation_space,
+            self.action_space,
+            self.buffer_size,
+            self.base_env_id,
+        )
+        self._attach_replay_buffer(dataset)

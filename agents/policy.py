@@ -32,11 +32,13 @@ __all__ = ["OBJECTIVES", "MPCPolicy"]
 class MPCPolicy(BasePolicy):
     """Receding-horizon control with a learned world model, behind SB3's ``BasePolicy`` API.
 
-    The world model is the attribute ``world_model`` (a submodule), so SB3's format saves its
-    weights in ``policy.pth``; the goal observation is the buffer ``goal_obs`` and is saved with
-    them. :meth:`_predict` encodes the (uint8, channel-first, not rescaled) observations to the
-    encoder mean and plans every env of the batch in one :class:`~ccmbrl.planning.MPCController`
-    call (:attr:`controller`) against :attr:`cost`, returning each first action.
+    The world model is the attribute ``world_model`` (a submodule), so its weights are in the
+    policy's state dict (``MPCAgent.save`` writes them as the zip's ``world_model.pt``, in the
+    model's own checkpoint format); the goal observation is the buffer ``goal_obs``, saved in
+    ``policy.pth``. :meth:`_predict` encodes the (uint8, channel-first, not rescaled)
+    observations to the encoder mean and plans every env of the batch in one
+    :class:`~ccmbrl.planning.MPCController` call (:attr:`controller`) against :attr:`cost`,
+    returning each first action.
 
     A recurrent world model (``world_model.is_recurrent``, e.g. an RSSM) is filtered instead of
     encoded: the controller keeps each env's belief and the action it last returned for it,
@@ -219,6 +221,40 @@ class MPCPolicy(BasePolicy):
                 f"{self.observation_space.shape}"
             )
         self.goal_obs.copy_(goal.to(self.goal_obs.device))
+
+    def check_can_plan(self) -> None:
+        """Plan once from the goal latent, so that an action space the planner cannot handle
+        fails here, clearly, and not at the first ``predict``.
+
+        A sampling planner optimises a constant cost (its search and the action codec are what
+        can fail, and the model's rollout would cost most of a load); a planner that needs the
+        model's derivatives (iLQR) plans on the model. The planner is reseeded afterwards, so
+        the check leaves no trace in the actions.
+        """
+        cost = self.cost  # outside the try: a bad cost_Q / cost_R is the cost's error
+        controller, optimizer = self.controller, self.planner
+        env = controller.model_env
+        z = env.check_latents(self.goal_latent.unsqueeze(0))
+        optimizer.check_size(1, env.latent_dim, env.actions.dim)
+        try:
+            with torch.no_grad():
+                if getattr(optimizer, "needs_dynamics", False):
+                    env.objective = cost
+                    problem = env.at(z)
+                    seq = optimizer.optimize(
+                        problem, env.actions, 1, device=z.device, dynamics=problem
+                    )
+                else:
+                    seq = optimizer.optimize(
+                        lambda a: a.new_zeros(a.shape[:2]), env.actions, 1, device=z.device
+                    )
+                env.from_model(seq[:, 0])
+        except (TypeError, ValueError, NotImplementedError) as err:
+            raise TypeError(
+                f"planner {self.planner_name!r} cannot plan for the action space "
+                f"{self.action_space}: {err}. Choose another planner (e.g. 'cem') or env"
+            ) from err
+        self.reseed()
 
     # -- acting --------------------------------------------------------------------------------
     def check_observation(self, observation: Any) -> None:

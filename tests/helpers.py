@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import io
+import json
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +39,40 @@ def tiny_agent_zip(path: Path, **kwargs: Any) -> Path:
     )
     agent.save(path)
     return path
+
+
+def format2_agent_zip(src: Path, dst: Path) -> Path:
+    """Rewrite an agent zip into format 2 (``ccmbrl.MPCAgent/2``), the layout ccmbrl wrote before
+    the world model got its own member: ``data`` names the world model's class and config, and
+    ``policy.pth`` holds its weights (prefix ``world_model.``) beside the rest of the policy.
+
+    :param src: a zip written by ``MPCAgent.save``
+    :param dst: the zip to write
+    :return: ``dst``
+    """
+    with zipfile.ZipFile(src) as zin:
+        members = {info.filename: zin.read(info.filename) for info in zin.infolist()}
+    model = torch.load(io.BytesIO(members.pop("world_model.pt")), weights_only=True)
+    policy = torch.load(io.BytesIO(members["policy.pth"]), weights_only=True)
+    data = json.loads(members["data"])
+    data["ccmbrl_format"] = "ccmbrl.MPCAgent/2"
+    data["world_model_class"] = {
+        ":type:": "<class 'type'>",
+        ":ccmbrl:": {"kind": "world_model_class", "name": model["class"]},
+    }
+    data["world_model_config"] = json.loads(model["config"])
+    if isinstance(data.get("plugins"), dict):  # format 2 wrote each config beside its type
+        form = data["plugins"][":ccmbrl:"]
+        form["plugins"] = [{"type": p["type"], **p["config"]} for p in form["plugins"]]
+    members["data"] = json.dumps(data, indent=4).encode()
+    weights = {f"world_model.{k}": v for k, v in model["state_dict"].items()}
+    buf = io.BytesIO()  # in the policy's state-dict order: its own buffer, the model, the cost
+    torch.save({"goal_obs": policy.pop("goal_obs"), **weights, **policy}, buf)
+    members["policy.pth"] = buf.getvalue()
+    with zipfile.ZipFile(dst, "w", compression=zipfile.ZIP_STORED) as zout:
+        for name, content in members.items():
+            zout.writestr(name, content)
+    return dst
 
 
 def tiny_dataset(

@@ -26,7 +26,7 @@ from tensordict import NonTensorData, TensorDict
 
 import ccmbrl  # noqa: F401
 from ccmbrl.agents import MPCAgent
-from ccmbrl.agents._io import _to_json
+from ccmbrl.agents.archive import _to_json
 from ccmbrl.data import HEADER_NAME, TransitionDataset, space_to_json
 from ccmbrl.models import E2C, WorldModel
 
@@ -187,15 +187,24 @@ def test_agent_zip_holds_no_pickle_and_is_sb3s_layout(agent_zip):
         "pytorch_variables.pth",
         "_stable_baselines3_version",
         "system_info.txt",
+        "world_model.pt",
     }
     assert not [k for k, v in data.items() if isinstance(v, dict) and ":serialized:" in v]
     assert data["observation_space"][":ccmbrl:"]["space"] == space_to_json(
         gym.spaces.Box(0, 255, (2, 48, 48), np.uint8)
     )
     assert data["policy_class"] == "MPCPolicy" and "lr_schedule" not in data
+    assert data["ccmbrl_format"] == "ccmbrl.MPCAgent/3"
+    # the world model is stored once, in its own checkpoint format, not in data or policy.pth
+    assert "world_model_config" not in data and "world_model_class" not in data
     # SB3's own reader takes it (weights-only tensors, JSON data)
     sb3_data, params, _ = load_from_zip_file(agent_zip, device="cpu")
-    assert sb3_data["world_model_config"]["latent_dim"] > 0 and "policy" in params
+    assert sb3_data["beta"] == 0.5 and set(params["policy"]) == {
+        "goal_obs",
+        "_cost.goal",
+        "_cost.Q",
+        "_cost.R",
+    }
 
 
 @pytest.mark.parametrize("how", ["path", "path+env", "safe=False"])

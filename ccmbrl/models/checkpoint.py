@@ -1,6 +1,10 @@
 """The world-model file of :meth:`WorldModel.save <ccmbrl.models.WorldModel.save>`: one torch
 file of tensors and plain values (class name, config and ``trained_on`` as JSON, the state dict, a
-BLAKE2b checksum), written atomically and read back without unpickling any object."""
+BLAKE2b checksum), written atomically and read back without unpickling any object.
+
+The same bytes can be written to and read from an open binary file instead of a path: an agent
+zip holds its world model as such a member (``world_model.pt``), so there is one checkpoint
+format. A file object is named in messages by its ``name`` attribute."""
 
 from __future__ import annotations
 
@@ -11,7 +15,7 @@ import pickle
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import torch
 from torch import nn
@@ -35,25 +39,37 @@ def _is_agent_zip(path: Path) -> bool:
     return "data" in names and "policy.pth" in names
 
 
-def read_checkpoint(path: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
+def _is_file_object(path: Any) -> bool:
+    return hasattr(path, "read") or hasattr(path, "write")
+
+
+def read_checkpoint(path: str | os.PathLike | IO[bytes]) -> tuple[Path, dict[str, Any]]:
     """Read and verify a file written by :meth:`WorldModel.save`, without unpickling objects.
 
-    :param path: the file (``.pt`` is tried when ``path`` has no suffix and does not exist)
-    :return: ``(path, payload)``; the payload's checksum (when it has one) is verified
+    :param path: the file (``.pt`` is tried when ``path`` has no suffix and does not exist), or
+        an open, seekable binary file holding one (e.g. an agent zip's ``world_model.pt``)
+    :return: ``(path, payload)``; the payload's checksum (when it has one) is verified; for a
+        file object, ``path`` is its ``name`` (what messages call it)
     """
-    path = Path(path)
-    if not path.exists():
-        path = _checkpoint_path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no saved world model at {str(path)!r}: pass a path from save()")
-    if _is_agent_zip(path):
-        raise ValueError(
-            f"{str(path)!r} is an agent zip (MPCAgent.save / SB3), not a world-model file: load "
-            "it with MPCAgent.load(path) and use agent.world_model, or pass a file from "
-            "WorldModel.save"
-        )
+    source: Any = path
+    if _is_file_object(path):
+        path = Path(str(getattr(path, "name", "<world-model stream>")))
+    else:
+        path = source = Path(path)
+        if not path.exists():
+            path = source = _checkpoint_path(path)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"no saved world model at {str(path)!r}: pass a path from save()"
+            )
+        if _is_agent_zip(path):
+            raise ValueError(
+                f"{str(path)!r} is an agent zip (MPCAgent.save / SB3), not a world-model file: "
+                "load it with MPCAgent.load(path) and use agent.world_model, or pass a file from "
+                "WorldModel.save"
+            )
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        payload = torch.load(source, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
         if "unsupported global" not in str(e).lower():  # not a pickled object: garbage
             raise ValueError(
@@ -94,23 +110,10 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
     return path, payload
 
 
-def write_checkpoint(
-    path: str | os.PathLike,
-    model: nn.Module,
-    name: str,
-    training_state: Mapping[str, Any] | None = None,
-) -> Path:
-    """Write ``model`` (registered as ``name``) to one file, atomically; see
-    :meth:`WorldModel.save <ccmbrl.models.WorldModel.save>`.
-
-    :param path: destination file (``.pt`` added when it has no suffix)
-    :param model: the world model
-    :param name: its registry name, which :meth:`WorldModel.load` rebuilds it from
-    :param training_state: tensors and plain values to resume training from
-    :return: the path written
-    """
-    path = _checkpoint_path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+def _payload(
+    model: nn.Module, name: str, training_state: Mapping[str, Any] | None
+) -> dict[str, Any]:
+    """The checkpoint's content: class name, config, ``trained_on``, weights, checksum."""
     payload: dict[str, Any] = {
         "format": _FORMAT,
         "class": name,
@@ -121,6 +124,31 @@ def write_checkpoint(
     if training_state is not None:
         payload["training_state"] = dict(training_state)
     payload["checksum"] = f"{DIGEST}:{payload_digest(payload)}"
+    return payload
+
+
+def write_checkpoint(
+    path: str | os.PathLike | IO[bytes],
+    model: nn.Module,
+    name: str,
+    training_state: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write ``model`` (registered as ``name``) to one file, atomically; see
+    :meth:`WorldModel.save <ccmbrl.models.WorldModel.save>`.
+
+    :param path: destination file (``.pt`` added when it has no suffix), or an open binary file
+        to write the same bytes into (its owner makes that write atomic, e.g. an agent zip)
+    :param model: the world model
+    :param name: its registry name, which :meth:`WorldModel.load` rebuilds it from
+    :param training_state: tensors and plain values to resume training from
+    :return: the path written (for a file object, its ``name``)
+    """
+    payload = _payload(model, name, training_state)
+    if _is_file_object(path):
+        torch.save(payload, path)
+        return Path(str(getattr(path, "name", "<world-model stream>")))
+    path = _checkpoint_path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     try:
         with atomic_open(path, "wb") as f:
             torch.save(payload, f)
