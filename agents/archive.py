@@ -9,8 +9,8 @@ weights, BLAKE2b checksum), so an agent's world model is stored the one way ever
 is. ``policy.pth`` holds the rest of the policy's state (the goal observation, the cost's
 buffers). Where SB3 would cloudpickle an attribute into ``data`` (spaces, arrays, plugins,
 deques) ``data`` holds a JSON form ``{":ccmbrl:": form}``; an attribute with none is refused
-with the fix. Loss plugins are stored by their own ``config()`` (:class:`SerialisablePlugin`,
-:func:`register_plugin`).
+with the fix. Loss plugins are stored by their own ``config()`` (ccmbrl.losses.SerialisablePlugin,
+ccmbrl.losses.register_plugin).
 
 Reading never unpickles unless ``allow_pickle=True``: ``data`` is JSON, every ``.pth`` member is
 read with ``torch.load(weights_only=True)`` and ``world_model.pt`` with
@@ -32,7 +32,7 @@ import zipfile
 import zlib
 from collections.abc import Collection
 from pathlib import Path
-from typing import Any, Protocol, TypeVar, runtime_checkable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -44,17 +44,14 @@ from stable_baselines3.common.utils import get_system_info
 from ccmbrl._atomic import atomic_path
 from ccmbrl.agents.policy import MPCPolicy
 from ccmbrl.data import space_from_json, space_to_json
-from ccmbrl.losses import ControllabilityLoss
+from ccmbrl.losses import plugin_from_spec, plugin_spec
 from ccmbrl.models.base import MODELS, WorldModel
 
 __all__ = [
     "FORMAT",
-    "PLUGINS",
     "WORLD_MODEL_MEMBER",
     "AgentArchive",
-    "SerialisablePlugin",
     "check_agent_zip",
-    "register_plugin",
     "zip_path",
 ]
 
@@ -78,82 +75,11 @@ _PICKLED = ":serialized:"
 _NUMERIC_KINDS = "biuf"
 
 
-# -- plugins that serialise themselves ------------------------------------------------------------
-@runtime_checkable
-class SerialisablePlugin(Protocol):
-    """A loss plugin an agent zip can hold: :meth:`config` gives JSON values that rebuild it.
-
-    The plugin's class rebuilds it with ``from_config(config)`` when it has that classmethod,
-    else with ``cls(**config)``; the class must be registered (:func:`register_plugin`) so that a
-    zip can name it without naming code to import.
-    """
-
-    def config(self) -> dict[str, Any]:
-        """:return: JSON values that rebuild the plugin"""
-        ...
-
-
-#: Plugin classes an agent zip may name, by name.
-PLUGINS: dict[str, type] = {}
-
-_P = TypeVar("_P", bound=type)
-
-
-def register_plugin(cls: _P, name: str | None = None) -> _P:
-    """Let agent zips hold plugins of ``cls`` (usable as a class decorator).
-
-    :param cls: a plugin class with a ``config()`` method (see :class:`SerialisablePlugin`)
-    :param name: the name zips store (default: the class name)
-    :return: ``cls``
-    """
-    if not (isinstance(cls, type) and callable(getattr(cls, "config", None))):
-        raise TypeError(
-            f"{cls!r} is not a plugin class with a config() method: give it "
-            "config() -> dict of JSON values (and from_config, or a constructor taking them)"
-        )
-    key = cls.__name__ if name is None else name
-    if PLUGINS.get(key, cls) is not cls:
-        raise ValueError(
-            f"plugin name {key!r} is taken by {PLUGINS[key]!r}: register {cls.__name__} with "
-            "another name, register_plugin(cls, name=...)"
-        )
-    PLUGINS[key] = cls
-    return cls
-
-
-register_plugin(ControllabilityLoss)
-
-
+# -- plugins that serialise themselves (their registry lives with the plugins, ccmbrl.losses) ---
 def _plugin_json(plugin: Any) -> dict[str, Any] | None:
-    """``{"type": name, "config": config}`` of a registered plugin, else ``None``."""
-    name = next((k for k, v in PLUGINS.items() if v is type(plugin)), None)
-    if name is None or not isinstance(plugin, SerialisablePlugin):
-        return None
-    config = plugin.config()
-    if not isinstance(config, dict) or not _is_plain(config):
-        return None
-    return {"type": name, "config": config}
-
-
-def _plugin_from_json(spec: Any) -> Any:
-    """The plugin a :func:`_plugin_json` form (or format 2's flat one) describes."""
-    if not isinstance(spec, dict):
-        raise ValueError(f"a plugin form must be an object, not {spec!r}")
-    spec = dict(spec)
-    name = spec.pop("type", None)
-    # format 2 wrote the config's keys beside "type"
-    config = spec["config"] if set(spec) == {"config"} else spec
-    if name not in PLUGINS:
-        raise ValueError(
-            f"unknown plugin type {name!r} (registered: {sorted(PLUGINS)}): import its module "
-            "and ccmbrl.agents.register_plugin(cls) before loading, or pass plugins=[...] to "
-            "MPCAgent.load"
-        )
-    if not isinstance(config, dict):
-        raise ValueError(f"plugin {name!r} has config={config!r}, not an object")
-    cls = PLUGINS[name]
-    from_config = getattr(cls, "from_config", None)
-    return from_config(config) if callable(from_config) else cls(**config)
+    """The ``{"type", "config"}`` form of a registered plugin with JSON values, else ``None``."""
+    form = plugin_spec(plugin)
+    return form if form is not None and _is_plain(form["config"]) else None
 
 
 # -- JSON forms of what SB3 would pickle ----------------------------------------------------------
@@ -227,7 +153,7 @@ def _from_json(form: Any) -> Any:
             )
         return MODELS[form["name"]]
     if kind == "plugins":
-        return [_plugin_from_json(spec) for spec in form["plugins"]]
+        return [plugin_from_spec(spec) for spec in form["plugins"]]
     if kind == "deque":
         maxlen = form["maxlen"]
         if not (maxlen is None or (isinstance(maxlen, int) and maxlen >= 0)):

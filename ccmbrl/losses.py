@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Mapping
-from typing import Any, Literal, Protocol
+from typing import Any, Literal, Protocol, TypeVar, runtime_checkable
 
 import torch
 
@@ -20,7 +20,17 @@ from ccmbrl._training_inputs import NonFiniteLossError
 from ccmbrl.control import log_det_gramian, log_min_eig_gramian
 from ccmbrl.models.base import WorldModel
 
-__all__ = ["CRITERIA", "ControllabilityLoss", "LossPlugin", "check_beta"]
+__all__ = [
+    "CRITERIA",
+    "PLUGINS",
+    "ControllabilityLoss",
+    "LossPlugin",
+    "SerialisablePlugin",
+    "check_beta",
+    "plugin_from_spec",
+    "plugin_spec",
+    "register_plugin",
+]
 
 CRITERIA = ("log_det", "log_min_eig")
 
@@ -268,3 +278,87 @@ class ControllabilityLoss:
 def _first_line(err: BaseException) -> str:
     text = str(err).strip()
     return text.splitlines()[0] if text else type(err).__name__
+
+
+# -- plugins that serialise themselves -------------------------------------------------------------
+@runtime_checkable
+class SerialisablePlugin(Protocol):
+    """A loss plugin a saved agent can hold: :meth:`config` gives JSON values that rebuild it.
+
+    The plugin's class rebuilds it with ``from_config(config)`` when it has that classmethod,
+    else with ``cls(**config)``; the class must be registered (:func:`register_plugin`) so that a
+    file can name it without naming code to import.
+    """
+
+    def config(self) -> dict[str, Any]:
+        """:return: JSON values that rebuild the plugin"""
+        ...
+
+
+#: Plugin classes a saved agent may name, by name.
+PLUGINS: dict[str, type] = {}
+
+_P = TypeVar("_P", bound=type)
+
+
+def register_plugin(cls: _P, name: str | None = None) -> _P:
+    """Let saved agents hold plugins of ``cls`` (usable as a class decorator).
+
+    :param cls: a plugin class with a ``config()`` method (see :class:`SerialisablePlugin`)
+    :param name: the name files store (default: the class name)
+    :return: ``cls``
+    """
+    if not (isinstance(cls, type) and callable(getattr(cls, "config", None))):
+        raise TypeError(
+            f"{cls!r} is not a plugin class with a config() method: give it "
+            "config() -> dict of JSON values (and from_config, or a constructor taking them)"
+        )
+    key = cls.__name__ if name is None else name
+    if PLUGINS.get(key, cls) is not cls:
+        raise ValueError(
+            f"plugin name {key!r} is taken by {PLUGINS[key]!r}: register {cls.__name__} with "
+            "another name, register_plugin(cls, name=...)"
+        )
+    PLUGINS[key] = cls
+    return cls
+
+
+def plugin_spec(plugin: Any) -> dict[str, Any] | None:
+    """``{"type": name, "config": config}`` of a plugin of a registered class, else ``None``.
+
+    :param plugin: a loss plugin
+    :return: its registered name and ``config()``, or ``None`` (unregistered, or no dict config)
+    """
+    name = next((k for k, v in PLUGINS.items() if v is type(plugin)), None)
+    if name is None or not isinstance(plugin, SerialisablePlugin):
+        return None
+    config = plugin.config()
+    return {"type": name, "config": config} if isinstance(config, dict) else None
+
+
+def plugin_from_spec(spec: Any) -> Any:
+    """The plugin a :func:`plugin_spec` form describes (or the older flat form, whose config keys
+    stand beside ``"type"``).
+
+    :param spec: ``{"type": name, "config": {...}}``
+    :return: the plugin
+    """
+    if not isinstance(spec, dict):
+        raise ValueError(f"a plugin form must be an object, not {spec!r}")
+    spec = dict(spec)
+    name = spec.pop("type", None)
+    config = spec["config"] if set(spec) == {"config"} else spec
+    if name not in PLUGINS:
+        raise ValueError(
+            f"unknown plugin type {name!r} (registered: {sorted(PLUGINS)}): import its module "
+            "and ccmbrl.losses.register_plugin(cls) before loading, or pass plugins=[...] to "
+            "MPCAgent.load"
+        )
+    if not isinstance(config, dict):
+        raise ValueError(f"plugin {name!r} has config={config!r}, not an object")
+    cls = PLUGINS[name]
+    from_config = getattr(cls, "from_config", None)
+    return from_config(config) if callable(from_config) else cls(**config)
+
+
+register_plugin(ControllabilityLoss)

@@ -22,9 +22,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import ccmbrl  # noqa: F401
 from ccmbrl.agents import MPCAgent, register_plugin
-from ccmbrl.agents.archive import PLUGINS, WORLD_MODEL_MEMBER, AgentArchive
+from ccmbrl.agents.archive import WORLD_MODEL_MEMBER, AgentArchive
 from ccmbrl.agents.facts import env_facts, goal_view
-from ccmbrl.losses import ControllabilityLoss
+from ccmbrl.losses import PLUGINS, ControllabilityLoss
 from ccmbrl.models import E2C, WorldModel
 from ccmbrl.planning import resolve_horizon
 
