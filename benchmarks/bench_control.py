@@ -101,8 +101,10 @@ def learned_row(spec, env, ds, **model):
     return row, m
 
 
-def run_task(env_id, protocol_name, dt, n_data, steps, n_starts, args):
-    spec = base_spec(env_id, protocol_name, n_data, steps, n_starts, args, dt=dt)
+def run_task(env_id, dt, n_data, steps, n_starts, args):
+    """The rows of one protocol table, scored on the protocol the env's record names
+    (``ccmbrl.evaluation.default_protocol``)."""
+    spec = base_spec(env_id, None, n_data, steps, n_starts, args, dt=dt)
     env = xp.make_env(spec)
     rows = {}
     rows["StateOracle"], oracle = learned_row(spec, env, None, name=xp.ORACLE)
@@ -125,9 +127,7 @@ def run_task(env_id, protocol_name, dt, n_data, steps, n_starts, args):
 def pendulum_table(args, n_data, steps, n_starts, out):
     """The pendulum swing-up table (issues 8, 9); returns its summary rows."""
     summary = []
-    rows, oracle, protocol = run_task(
-        "ccmbrl/PixelPendulum-v1", "pendulum-swingup", 0.1, n_data, steps, n_starts, args
-    )
+    rows, oracle, protocol = run_task("ccmbrl/PixelPendulum-v1", 0.1, n_data, steps, n_starts, args)
     limits = swingup_limit(oracle, protocol.start_states(0, n_starts), steps, protocol.goal_radius)
     limit = float(np.mean(limits))
     print(f"\nPendulum swing-up (dt 0.1, {steps} steps, {n_starts} starts); physical limit "
@@ -170,7 +170,7 @@ def pendulum_table(args, n_data, steps, n_starts, out):
 def cartpole_table(args, n_data, steps, n_starts, out):
     """The cart-pole balance table (issue 9); returns its summary rows."""
     summary = []
-    rows, _, _ = run_task("ccmbrl/PixelCartPole-v1", "cartpole", None, n_data, steps, n_starts,
+    rows, _, _ = run_task("ccmbrl/PixelCartPole-v1", None, n_data, steps, n_starts,
                           argparse.Namespace(**{**vars(args), "no_e2c": True}))  # fmt: skip
     print(f"\nCart-pole balance ({steps} steps, {n_starts} starts)")
     table = []

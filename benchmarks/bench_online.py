@@ -8,9 +8,9 @@ Nothing in the library is edited: the benchmark wraps, on the agent it builds, t
 ``step`` (physics and rendering), ``predict`` (encoding and planning, once per MPC step), the
 random-phase sampler, the replay-buffer writes, ``train`` (one refit), and inside a refit
 (:func:`ccmbrl.recipes.train_model`) the autoencoder's ``fit``, the latent-dynamics refit
-``FrameAE.fit_dynamics`` split into encoding the buffer and the inner ``fit``, and the calls of
-the β = 0 controllability diagnostic (``ControllabilityLoss``) inside it. ``learn`` minus the
-timed parts is the rest (callbacks, logging, the loop itself).
+``ccmbrl.recipes.fit_dynamics`` split into encoding the buffer and the inner ``fit``, and the
+calls of the β = 0 controllability diagnostic (``ControllabilityLoss``) inside it. ``learn``
+minus the timed parts is the rest (callbacks, logging, the loop itself).
 
 Figures: per-call medians (ms), totals (s) and shares of the ``learn`` wall time, and every
 refit's split as the buffer grows. The training returns (``ep_info_buffer``) are printed too:
@@ -37,7 +37,7 @@ import torch
 from _common import write_result
 
 import ccmbrl  # noqa: F401  (registers the ccmbrl/ ids)
-from ccmbrl import training
+from ccmbrl import recipes, training
 from ccmbrl.agents import MPCAgent
 from ccmbrl.agents import mpc as mpc_module
 
@@ -109,9 +109,11 @@ def instrument(agent: MPCAgent, timers: Timers) -> Callable[[], None]:
     agent.predict = timers.wrap("predict", agent.predict)  # type: ignore[method-assign]
     model = agent.world_model
     inner_fit_model = getattr(model, "dynamics", None)
-    fit_dynamics = getattr(model, "fit_dynamics", None)
-    if fit_dynamics is not None:
-        model.fit_dynamics = timers.wrap("dynamics_refit", fit_dynamics, nested=True)  # type: ignore[method-assign]
+    # the recipe's latent-dynamics stage runs through its runner table: time it there
+    original_dynamics = recipes.STAGE_RUNNERS["fit_dynamics"]
+    recipes.STAGE_RUNNERS["fit_dynamics"] = timers.wrap(
+        "dynamics_refit", original_dynamics, nested=True
+    )
     agent.plugins = [TimedPlugin(p, timers) for p in agent.plugins]
     # the planning proper: the policy's MPCController.plan (latents -> actions), or, in a policy
     # without a controller, the planner's plan
@@ -170,6 +172,7 @@ def instrument(agent: MPCAgent, timers: Timers) -> Callable[[], None]:
     training._image_grid = timers.wrap("image_grid", original_grid, nested=True)
 
     def undo() -> None:
+        recipes.STAGE_RUNNERS["fit_dynamics"] = original_dynamics
         training.fit = original_fit
         training._image_grid = original_grid
         for name, fn in originals.items():

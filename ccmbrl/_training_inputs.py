@@ -10,6 +10,7 @@ from typing import Any
 import gymnasium as gym
 import torch
 
+from ccmbrl.envs import base_env_id
 from ccmbrl.models.actions import space_action_dim, to_model_action
 from ccmbrl.models.base import WorldModel
 
@@ -126,13 +127,6 @@ def model_loss(
     return loss, info, z
 
 
-def _base_id(env_id: str | None) -> str | None:
-    """The base env under a registered pixel env id (``ccmbrl/PixelPendulum-v1`` → Pendulum)."""
-    from ccmbrl.envs import base_env_id
-
-    return None if env_id is None else base_env_id(env_id)
-
-
 def data_spec(dataset: Any) -> dict[str, Any] | None:
     """What a model trained on ``dataset`` is for: base env id and action space (JSON)."""
     from ccmbrl.data import space_to_json
@@ -141,7 +135,7 @@ def data_spec(dataset: Any) -> dict[str, Any] | None:
     env_id = getattr(dataset, "env_id", None)
     meta = getattr(dataset, "meta", None) or {}
     base = meta.get("base_env_id") if isinstance(meta, Mapping) else None
-    base = base or _base_id(env_id)
+    base = base or base_env_id(env_id, default=None)
     if space is None and base is None:
         return None
     try:
@@ -160,14 +154,10 @@ def env_spec(env: gym.Env) -> dict[str, Any]:
     :return: ``{"env_id", "base_env_id", "action_space", "dt"}``
     """
     from ccmbrl.data import space_to_json
-    from ccmbrl.envs import base_env_id
     from ccmbrl.tasks import TASKS
 
     spec = env.spec
-    try:
-        base = base_env_id(env)
-    except (TypeError, ValueError):
-        base = None
+    base = base_env_id(env, default=None)
     task = TASKS.get(base or "")
     try:
         space = space_to_json(env.action_space)
@@ -227,7 +217,7 @@ def check_dataset_env(dataset: Any, env: str | gym.Env) -> None:
     :param dataset: a :class:`~ccmbrl.data.TransitionDataset`
     :param env: the env (or its id, pixel or base) the data is meant for
     """
-    want = env_spec(env)["base_env_id"] if isinstance(env, gym.Env) else _base_id(env)
+    want = base_env_id(env, default=None)
     spec = data_spec(dataset)
     have = None if spec is None else spec.get("base_env_id")
     if want is not None and have is not None and want != have:

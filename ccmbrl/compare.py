@@ -29,7 +29,7 @@ from stable_baselines3.common.preprocessing import is_image_space
 import ccmbrl  # noqa: F401  (registers the ccmbrl/ env ids)
 from ccmbrl._atomic import atomic_open, atomic_path
 from ccmbrl._compare_agents import _make_agent  # the contenders (tests build one directly)
-from ccmbrl.envs import base_env_id
+from ccmbrl.envs import base_env_id, find_pixel_wrapper
 
 __all__ = ["ALGOS", "ComparisonResult", "compare", "default_algos", "plot_runs"]
 
@@ -38,9 +38,13 @@ ALGOS = ("MPC", "PPO", "SAC", "DQN", "PPO-state", "SAC-state", "DQN-state")
 
 
 def _is_pixel_env(env: gym.Env) -> bool:
-    """Whether ``env`` is a ccmbrl pixel env (its base env id differs from its own id)."""
-    own = env.spec.id if env.spec is not None else None
-    return base_env_id(env) != own or is_image_space(env.observation_space)
+    """Whether ``env`` observes pixels: a ccmbrl pixel view of a base env (it wraps a
+    :class:`~ccmbrl.envs.PixelObservation`), or any env whose observations are SB3 images."""
+    try:
+        find_pixel_wrapper(env)
+    except TypeError:
+        return is_image_space(env.observation_space)
+    return True
 
 
 def default_algos(env_id: str) -> tuple[str, ...]:

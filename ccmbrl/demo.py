@@ -10,10 +10,11 @@ swing-up starts. It prints time-in-goal (also as a fraction of the physical limi
 filmstrip and a GIF of the pixel model swinging the pendulum up, and TensorBoard runs.
 
 ``ccmbrl demo --env ID`` runs the same job on another pixel env (:meth:`DemoConfig.for_env`): its
-protocol comes from :func:`ccmbrl.experiment.default_protocol` (Gymnasium's own episode starts,
-scored by return, for an env without one in ``ccmbrl.evaluation.PROTOCOLS``), its horizon from
-its task (:func:`ccmbrl.planning.resolve_horizon`); the oracle row becomes random actions where
-no ``StateOracle`` exists, and the state model sees :func:`~ccmbrl.evaluation.state_features`.
+protocol is the one its env record names (:func:`ccmbrl.evaluation.default_protocol`;
+Gymnasium's own episode starts, scored by return, for an env whose record names none), its
+horizon from its task (:func:`ccmbrl.planning.resolve_horizon`); the oracle row becomes random
+actions where no ``StateOracle`` exists, and the state model sees
+:func:`~ccmbrl.evaluation.state_features`.
 Every row is built with the steps of :mod:`ccmbrl.experiment`.
 """
 
@@ -60,7 +61,7 @@ class DemoConfig:
     :param dynamics_epochs: latent-dynamics epochs (``None``: its recipe)
     :param state_epochs: state-model epochs (``None``: its recipe)
     :param protocol: the evaluation protocol (``None``: the env's,
-        :func:`ccmbrl.experiment.default_protocol`)
+        :func:`ccmbrl.evaluation.default_protocol`)
     """
 
     env_id: str = DEMO_ENV

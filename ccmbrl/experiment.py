@@ -57,7 +57,6 @@ __all__ = [
     "ProtocolSpec",
     "build_model",
     "build_planner",
-    "default_protocol",
     "episode_returns",
     "evaluate",
     "latent_fn",
@@ -339,7 +338,8 @@ class ProtocolSpec(_Section):
     """How a controller is scored (:func:`ccmbrl.evaluation.evaluate_controller`).
 
     :param name: a key of :data:`ccmbrl.evaluation.PROTOCOLS`, ``"episodes"`` (Gymnasium's own
-        starts, scored by return) or ``None`` (the env's: :func:`default_protocol`)
+        starts, scored by return) or ``None`` (the one the env's record names,
+        :func:`ccmbrl.evaluation.default_protocol`; ``"episodes"`` where it names none)
     :param n_starts: start states (episodes) per row (``None``: the protocol's; episodes: 5)
     :param steps: steps per episode (``None``: the protocol's; episodes: until the env ends)
     :param objective: what the planner minimises: ``"return"`` (minus the predicted return) or
@@ -782,24 +782,17 @@ def refit_dynamics(
                      progress_bar=progress_bar, **fit_kwargs)  # fmt: skip
 
 
-def default_protocol(env: gym.Env) -> str:
-    """The protocol an env is scored on when a spec leaves it out (``protocol.name=None``).
+def _protocol_name(env: gym.Env) -> str:
+    """The protocol an env is scored on when a spec leaves it out (``protocol.name=None``): the
+    one its record names (:func:`ccmbrl.evaluation.default_protocol`), or ``"episodes"``
+    (Gymnasium's own starts) for an env whose record names none."""
+    from ccmbrl.envs import ENV_RECORDS, base_env_id
+    from ccmbrl.evaluation import default_protocol
 
-    The base env's protocol in :data:`ccmbrl.evaluation.PROTOCOLS`; of several, the one that
-    starts on both sides of the goal (``mirror``: the pendulum's PCC swing-up); ``"episodes"``
-    (Gymnasium's own starts) for an env without one.
-
-    :param env: the env
-    :return: a protocol name
-    """
-    from ccmbrl.envs import base_env_id
-    from ccmbrl.evaluation import PROTOCOLS
-
-    base = base_env_id(env)
-    own = [p for p in PROTOCOLS.values() if p.base_id == base]
-    if not own:
+    record = ENV_RECORDS.get(base_env_id(env, default=None) or "")
+    if record is None or record.protocol is None:
         return EPISODES
-    return next((p for p in own if p.mirror), own[0]).name if len(own) > 1 else own[0].name
+    return default_protocol(env).name
 
 
 def resolve_protocol(spec: ExperimentSpec, env: gym.Env) -> Any:
@@ -811,7 +804,7 @@ def resolve_protocol(spec: ExperimentSpec, env: gym.Env) -> Any:
     """
     from ccmbrl.evaluation import check_protocol
 
-    name = spec.protocol.name or default_protocol(env)
+    name = spec.protocol.name or _protocol_name(env)
     if name == EPISODES:
         return None
     try:

@@ -6,12 +6,13 @@ A model declares its recipe as ordered :class:`~ccmbrl.models.base.Stage` s
 ``train_defaults``): one ``"model"`` stage for most models, ``"model"`` then ``"dynamics"`` for
 a decoupled model (:class:`~ccmbrl.models.FrameAE`: the autoencoder, then the latent dynamics on
 its frozen codes, with the loss plugins applied there). :func:`train_model` runs them in order;
-:func:`fit_dynamics` is that second stage, so the models themselves never import the trainer.
+:func:`fit_dynamics` is that second stage (``Stage(method="fit_dynamics")``, one of
+:data:`STAGE_RUNNERS`), so the models themselves never import the trainer.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from typing import Any
 
@@ -23,7 +24,7 @@ from ccmbrl import training
 from ccmbrl.data import TransitionDataset
 from ccmbrl.models.base import TRAIN_DEFAULTS, Stage, WorldModel
 
-__all__ = ["Stage", "fit_dynamics", "recipe", "run_stage", "train_model"]
+__all__ = ["STAGE_RUNNERS", "Stage", "fit_dynamics", "recipe", "run_stage", "train_model"]
 
 #: Used for models that declare no ``train_defaults`` (the same dict as
 #: :data:`ccmbrl.models.base.TRAIN_DEFAULTS`).
@@ -73,8 +74,10 @@ def run_stage(
     progress_bar: bool = False,
     **fit_kwargs: Any,
 ) -> list[dict[str, float]]:
-    """Run one stage of a recipe: :func:`ccmbrl.training.fit` on the model, or the model's
-    ``stage.method``, with the stage's epochs, batch size and learning rate.
+    """Run one stage of a recipe with the stage's epochs, batch size and learning rate:
+    :func:`ccmbrl.training.fit` on the model, the runner :data:`STAGE_RUNNERS` holds under
+    ``stage.method`` (``"fit_dynamics"``: :func:`fit_dynamics`), or else the model's own method
+    of that name.
 
     :param model: the world model
     :param stage: the stage
@@ -96,13 +99,25 @@ def run_stage(
     }
     if stage.method is None:
         return training.fit(model, dataset, **kwargs)
+    runner = STAGE_RUNNERS.get(stage.method)
+    if runner is not None:
+        if callable(getattr(model, stage.method, None)):
+            # the old home of a runner (FrameAE.fit_dynamics): refuse rather than pick one
+            raise TypeError(
+                f"{type(model).__name__} defines {stage.method}(), but recipe stage "
+                f"{stage.name!r} with method={stage.method!r} runs "
+                f"ccmbrl.recipes.{runner.__name__}: rename the model's method and name the new "
+                "name in recipe_stages(), or delete it"
+            )
+        return runner(model, dataset, **kwargs)
     run = getattr(model, stage.method, None)
     if not callable(run):
         raise TypeError(
             f"{type(model).__name__} declares the recipe stage {stage.name!r} run by "
-            f"{stage.method!r}, but has no such method: implement {stage.method}(dataset, "
-            "epochs=, batch_size=, lr=, plugins=, seed=, progress_bar=), or override "
-            "recipe_stages()"
+            f"{stage.method!r}, which is neither a runner of ccmbrl.recipes.STAGE_RUNNERS "
+            f"({sorted(STAGE_RUNNERS)}) nor a method of the model: implement "
+            f"{stage.method}(dataset, epochs=, batch_size=, lr=, plugins=, seed=, progress_bar=), "
+            "or override recipe_stages()"
         )
     return run(dataset, **kwargs)
 
@@ -119,7 +134,8 @@ def fit_dynamics(
     **fit_kwargs: Any,
 ) -> list[dict[str, float]]:
     """Fit a decoupled model's inner latent dynamics on its frozen encoder's codes (FrameAE's
-    ``"dynamics"`` stage, :meth:`FrameAE.fit_dynamics <ccmbrl.models.FrameAE.fit_dynamics>`).
+    ``"dynamics"`` stage, ``Stage(method="fit_dynamics")``). Cheap: a refit with other loss
+    plugins (a β sweep) reuses the trained encoder.
 
     The whole dataset is encoded once (``model.latent_transitions``); then
     :func:`ccmbrl.training.fit` trains ``model.dynamics`` (a world model on the latents) on those
@@ -171,6 +187,12 @@ def fit_dynamics(
     )
     model.eval()
     return history
+
+
+#: The recipe's own stage runners, by the name a :class:`Stage`'s ``method`` gives:
+#: ``runner(model, dataset, *, epochs, batch_size, lr, plugins, seed, progress_bar, **fit_kwargs)
+#: -> history``. A ``method`` not found here names a method of the model itself.
+STAGE_RUNNERS: dict[str, Callable[..., list[dict[str, float]]]] = {"fit_dynamics": fit_dynamics}
 
 
 def train_model(

@@ -16,10 +16,6 @@ from ccmbrl.envs.record import _RECORDS, EnvRecord, StateSampler
 
 __all__ = ["StateSampler", "box_sampler", "get_state_sampler", "register_state_sampler"]
 
-# The registry a test fixture snapshots and restores around user code (tests/test_docs_code.py):
-# samplers are fields of the env records now, so restoring the records restores them.
-_SAMPLERS = _RECORDS
-
 
 def box_sampler(low: Sequence[float], high: Sequence[float]) -> StateSampler:
     """A sampler drawing each state coordinate uniformly from ``[low_i, high_i]``.

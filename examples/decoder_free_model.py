@@ -24,7 +24,7 @@ from ccmbrl import evaluation as ev
 from ccmbrl.agents import MPCAgent
 from ccmbrl.data import collect
 from ccmbrl.models import WorldModel, register_model
-from ccmbrl.models.frame_ae import SpatialSoftmaxEncoder
+from ccmbrl.models.frame_parts import SpatialSoftmaxEncoder
 from ccmbrl.models.mlp import mlp
 from ccmbrl.recipes import train_model
 

@@ -30,6 +30,15 @@ def test_console_script_help():
         assert name in proc.stdout
 
 
+def test_python_m_ccmbrl_runs_the_cli():
+    demo = subprocess.run([sys.executable, "-m", "ccmbrl", "demo", "--help"],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert demo.returncode == 0 and demo.stdout.startswith("usage: ccmbrl demo")
+    bad = subprocess.run([sys.executable, "-m", "ccmbrl", "no-such-command"],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert bad.returncode == 2 and "invalid choice" in bad.stderr  # the CLI's parser answered
+
+
 @pytest.mark.parametrize("name", SUBCOMMANDS)
 def test_subcommand_help(capsys, name):
     code, out, _ = run(capsys, name, "--help")

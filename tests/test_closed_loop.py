@@ -1,4 +1,4 @@
-"""One closed-loop evaluator (issue 10): every controller through it, the oracle scored one way.
+"""One closed-loop evaluator: every controller through it, the oracle scored one way.
 
 ``ccmbrl evaluate --model oracle``, the sweep's oracle reference and the evaluator's own
 ``oracle_controller`` must give the same numbers on the same starts; before issue 10 the CLI

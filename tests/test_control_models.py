@@ -18,6 +18,7 @@ from ccmbrl.planning import (
     colored_noise,
     make_planner,
 )
+from ccmbrl.recipes import fit_dynamics
 from ccmbrl.training import fit
 
 BOX1 = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
@@ -293,7 +294,7 @@ def test_frame_ae_fit_and_fit_dynamics(pixel_data, tmp_path):
     assert hist[-1]["train/reconstruction"] < hist[0]["train/reconstruction"] or len(hist) == 2
     assert np.isfinite(hist[-1]["train/loss"])
     before = [p.clone() for p in model.encoder.parameters()]
-    inner = model.fit_dynamics(ds, epochs=2, seed=0)
+    inner = fit_dynamics(model, ds, epochs=2, seed=0)
     assert "train/dynamics_mse" in inner[-1]
     for p, q in zip(before, model.encoder.parameters()):
         assert torch.equal(p, q)  # the encoder is frozen in the decoupled refit

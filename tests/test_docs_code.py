@@ -80,7 +80,7 @@ def small_budgets(monkeypatch, tmp_path):
     import ccmbrl.sweep as sweep_mod
     import ccmbrl.training as training_mod
     from ccmbrl.agents import MPCAgent
-    from ccmbrl.envs import samplers
+    from ccmbrl.envs import record
     from ccmbrl.models import MODELS
 
     monkeypatch.chdir(tmp_path)
@@ -131,7 +131,8 @@ def small_budgets(monkeypatch, tmp_path):
     tiny = dict(n_train=64, n_eval_data=32, epochs_base=1, epochs_finetune=1, n_starts=1,
                 eval_steps=3, n_pred=2, k_max=3)  # fmt: skip
     monkeypatch.setattr(sweep_mod.config, "QUICK", tiny)  # what make_config(quick=True) reads
-    registries = [gymnasium.registry, MODELS, samplers._SAMPLERS]
+    # the env records hold every sampler, renderer and task a page registers
+    registries = [gymnasium.registry, MODELS, record._RECORDS]
     saved = [dict(r) for r in registries]
     yield
     for registry, before in zip(registries, saved):

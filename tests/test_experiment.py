@@ -113,13 +113,22 @@ def test_spec_from_argv_and_variants():
         xp.spec_from_argv(tiny(), ["data.n=-3"])
 
 
-def test_default_protocol_is_asked_from_the_protocols():
+def test_a_spec_without_a_protocol_is_scored_on_the_one_the_env_record_names():
+    from ccmbrl.evaluation import default_protocol
+    from ccmbrl.sweep import NAMED_PRESETS, PRESETS
+
     for env_id, name in [("ccmbrl/PixelPendulum-v1", "pendulum-swingup"),
                          ("ccmbrl/PixelCartPole-v1", "cartpole"),
-                         ("ccmbrl/PixelAcrobot-v1", xp.EPISODES)]:  # fmt: skip
+                         ("ccmbrl/PixelAcrobot-v1", None)]:  # fmt: skip
         env = gym.make(env_id)
-        assert xp.default_protocol(env) == name
+        protocol = xp.resolve_protocol(tiny(env={"id": env_id}, protocol={"name": None}), env)
+        assert (None if protocol is None else protocol.name) == name  # None: Gymnasium's starts
+        if name is not None:
+            assert protocol is default_protocol(env)
         env.close()
+    # the sweep presets ask the same record
+    assert PRESETS["ccmbrl/PixelCartPole-v1"].eval_protocol == "cartpole"
+    assert NAMED_PRESETS["frameae"].eval_protocol == default_protocol("Pendulum-v1").name
 
 
 def test_runner_gives_the_numbers_of_the_direct_calls():
@@ -174,13 +183,15 @@ def test_state_model_and_refit_match_the_direct_calls():
                                  cost=RewardObjective(direct_mlp), n_starts=1, steps=4)  # fmt: skip
     assert row["return_per_start"] == direct["return_per_start"]
 
-    # β applied in a refit of FrameAE's latent dynamics, as model.fit_dynamics does it
+    # β applied in a refit of FrameAE's latent dynamics, as ccmbrl.recipes.fit_dynamics does it
+    from ccmbrl.recipes import fit_dynamics
+
     pixel_spec = tiny(controllability=ControllabilitySpec(1e-4))
     fae = xp.build_model(pixel_spec, env)
     xp.train(tiny(), fae, ds)
     by_hand = copy.deepcopy(fae)
     xp.refit_dynamics(pixel_spec, fae, ds)
-    by_hand.fit_dynamics(ds, epochs=1, seed=0, plugins=[ControllabilityLoss(beta=1e-4)])
+    fit_dynamics(by_hand, ds, epochs=1, seed=0, plugins=[ControllabilityLoss(beta=1e-4)])
     z, a = torch.randn(5, fae.latent_dim), torch.zeros(5, fae.action_dim)
     with torch.no_grad():
         assert torch.equal(fae.transition(z, a), by_hand.transition(z, a))

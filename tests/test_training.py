@@ -225,9 +225,9 @@ def test_reconstruction_beats_mean_image(pendulum, trained):
 
 # -- the recipe: declared stages run in order by train_model (issue 19) -------------------------
 def _record_stages(monkeypatch):
-    """Replace ``fit`` and ``FrameAE.fit_dynamics`` by recorders of each stage's arguments."""
-    from ccmbrl import training
-    from ccmbrl.models import FrameAE
+    """Replace ``fit`` and the recipe's ``fit_dynamics`` runner by recorders of each stage's
+    arguments."""
+    from ccmbrl import recipes, training
 
     calls = []
 
@@ -235,12 +235,12 @@ def _record_stages(monkeypatch):
         calls.append(("fit", type(model).__name__, kw))
         return [{"train/loss": 0.0}] * kw["epochs"]
 
-    def fake_fit_dynamics(self, dataset, **kw):
-        calls.append(("fit_dynamics", type(self).__name__, kw))
+    def fake_fit_dynamics(model, dataset, **kw):
+        calls.append(("fit_dynamics", type(model).__name__, kw))
         return [{"train/loss": 0.0}] * kw["epochs"]
 
     monkeypatch.setattr(training, "fit", fake_fit)
-    monkeypatch.setattr(FrameAE, "fit_dynamics", fake_fit_dynamics)
+    monkeypatch.setitem(recipes.STAGE_RUNNERS, "fit_dynamics", fake_fit_dynamics)
     return calls
 
 
@@ -274,6 +274,22 @@ def test_train_model_runs_frame_ae_stages_with_the_same_settings(monkeypatch):
         {"epochs": 2, "batch_size": 64, "lr": 5e-4},
         {"epochs": 4, "batch_size": 256, "lr": 1e-3},
     ]
+
+
+def test_the_dynamics_stage_is_the_recipes_runner_not_a_model_method(monkeypatch):
+    from ccmbrl.models import FrameAE
+    from ccmbrl.recipes import train_model
+
+    calls = _record_stages(monkeypatch)
+    assert not hasattr(FrameAE, "fit_dynamics")  # one home: ccmbrl.recipes.fit_dynamics
+
+    class OwnRefit(FrameAE):  # the old hook, written by a subclass: refused, not shadowed
+        def fit_dynamics(self, dataset, **kw):
+            return []
+
+    with pytest.raises(TypeError, match="defines fit_dynamics"):
+        train_model(OwnRefit.for_env("ccmbrl/PixelPendulum-v1"), None)
+    assert [kind for kind, *_ in calls] == ["fit"]  # the autoencoder ran, the refit did not
 
 
 @pytest.mark.parametrize(

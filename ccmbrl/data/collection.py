@@ -12,7 +12,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ccmbrl.data.dataset import TransitionDataset
-from ccmbrl.envs import PixelObservation, find_pixel_wrapper, get_state_sampler
+from ccmbrl.envs import PixelObservation, base_env_id, find_pixel_wrapper, get_state_sampler
 from ccmbrl.envs.dynamics import step_states
 
 _CHUNK = 2048  # transitions per collection chunk (progress-bar granularity)
@@ -73,11 +73,12 @@ def _collect_uniform(
     seed: int | None,
     bar: tqdm,
 ) -> dict[str, np.ndarray]:
-    if pixel.base_env_id is None:
+    base_id = base_env_id(env, default=None)
+    if base_id is None:
         raise ValueError(
             "sampler='uniform' needs the base env id: create the base env with gym.make(id)"
         )
-    draw = get_state_sampler(pixel.base_env_id)
+    draw = get_state_sampler(base_id)
     base, space, f = env.unwrapped, env.action_space, pixel.frames
     env.reset(seed=seed)  # seeds the base env's own generator (noise, if any)
     first = np.asarray(draw(rng, n), dtype=np.float64)
@@ -152,7 +153,7 @@ def _env_dt(env: gym.Env) -> float | None:
     """The env's time step from its task (``None`` for envs without one)."""
     from ccmbrl.tasks import TASKS
 
-    task = TASKS.get(find_pixel_wrapper(env).base_env_id or "")
+    task = TASKS.get(base_env_id(env, default=None) or "")
     return None if task is None else task.env_dt(env)
 
 
@@ -211,7 +212,7 @@ def collect(
     meta = {
         "sampler": sampler,
         "seed": seed,
-        "base_env_id": pixel.base_env_id,
+        "base_env_id": base_env_id(env, default=None),
         "frames": pixel.frames,
         "size": list(pixel.size),
         "env_kwargs": env_kwargs or {},

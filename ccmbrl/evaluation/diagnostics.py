@@ -110,7 +110,7 @@ def fit_linear_probe(model: WorldModel, dataset: Any, *, max_samples: int = 4096
     z = _encode_means(model, obs).double().cpu().numpy()
     X = np.concatenate([z, np.ones((len(z), 1))], 1)
     meta = getattr(dataset, "meta", None) or {}
-    base = meta.get("base_env_id") or getattr(dataset, "env_id", None)
+    base = base_env_id(meta.get("base_env_id") or getattr(dataset, "env_id", None), default=None)
     Y = state_features(states, base)
     w, *_ = np.linalg.lstsq(X, Y, rcond=None)
     return LinearProbe(w, base)

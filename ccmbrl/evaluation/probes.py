@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ccmbrl.envs import base_env_id
 from ccmbrl.evaluation.protocols import state_feature_names, state_features
 from ccmbrl.models.base import WorldModel
 
@@ -44,7 +45,7 @@ def probe_r2(
     :param dataset: a ``TransitionDataset`` with ``state``
     :param quadratic: add the latents' pairwise products to the probe's features
     :param max_samples: transitions used (the leading ones)
-    :param base_id: base env id (default: the dataset's ``meta["base_env_id"]``)
+    :param base_id: env id, base or pixel (default: the dataset's ``meta["base_env_id"]``)
     :return: ``{"probe/r2_<feature>": R², ...}``
     """
     states = getattr(dataset, "state", None)
@@ -53,7 +54,9 @@ def probe_r2(
     n = min(len(dataset), int(max_samples))
     if n < 8:
         raise ValueError(f"the dataset has {n} transitions: a probe needs at least 8")
-    base = base_id or (getattr(dataset, "meta", None) or {}).get("base_env_id")
+    base = base_env_id(
+        base_id or (getattr(dataset, "meta", None) or {}).get("base_env_id"), default=None
+    )
     z = _latents(model, torch.as_tensor(dataset.obs[:n]))
     if quadratic:
         z = np.concatenate([z, (z[:, :, None] * z[:, None, :]).reshape(n, -1)], 1)
@@ -159,7 +162,7 @@ def kstep_errors(
     :param seed: seed of starts and actions
     :return: ``{"kstep/latent_k": …, "kstep/reward_k": …}``
     """
-    from ccmbrl.envs import base_env_id, get_state_sampler, reset_to_state
+    from ccmbrl.envs import get_state_sampler, reset_to_state
     from ccmbrl.evaluation.diagnostics import rollout_actions
     from ccmbrl.planning.model_env import LatentModelEnv
 

@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 # re-exported: planners, evaluators and tests import the action conversions from here
+from ccmbrl.envs import base_env_id
 from ccmbrl.models.actions import from_model_action, space_action_dim, to_model_action  # noqa: F401
 from ccmbrl.models.checkpoint import read_checkpoint, write_checkpoint
 
@@ -46,10 +47,11 @@ class Stage:
     :meth:`WorldModel.recipe_stages` in order.
 
     A stage is run as ``fit(model, dataset, epochs=, batch_size=, lr=, plugins=, seed=,
-    progress_bar=, **fit_kwargs)`` (:func:`ccmbrl.training.fit`), or, with ``method``, as the
-    model's own method of that name called with the same arguments (less ``model``), which
-    returns its history like ``fit`` (e.g. :meth:`~ccmbrl.models.FrameAE.fit_dynamics`: the
-    latent dynamics on the frozen encoder's codes).
+    progress_bar=, **fit_kwargs)`` (:func:`ccmbrl.training.fit`), or, with ``method``, by the
+    recipe's runner of that name (:data:`ccmbrl.recipes.STAGE_RUNNERS`: ``"fit_dynamics"`` is
+    :func:`ccmbrl.recipes.fit_dynamics`, the latent dynamics on the frozen encoder's codes) with
+    the same arguments, or else by the model's own method of that name (the same arguments, less
+    ``model``); each returns its history like ``fit``.
 
     :param name: the stage's name (``"model"``, ``"dynamics"``, …); the history of every stage but
         the first is returned with its keys prefixed ``"<name>/"``
@@ -61,8 +63,8 @@ class Stage:
     :param fit_kwargs: whether the caller's further ``fit`` arguments (``logger``,
         ``tensorboard_log``, ``checkpoint``, ``resume``, ``callback``, ``device``, …) go to this
         stage
-    :param method: name of the model's method that runs this stage; ``None``: ``fit`` on the
-        model itself
+    :param method: what runs this stage: a runner of :data:`ccmbrl.recipes.STAGE_RUNNERS`
+        (``"fit_dynamics"``) or a method of the model; ``None``: ``fit`` on the model itself
     """
 
     name: str
@@ -83,8 +85,9 @@ class Stage:
             not isinstance(self.method, str) or not self.method.isidentifier()
         ):
             raise ValueError(
-                f"Stage method={self.method!r} must name a method of the model, e.g. "
-                "'fit_dynamics', or be None (train the model itself with fit)"
+                f"Stage method={self.method!r} must name a stage runner of "
+                "ccmbrl.recipes.STAGE_RUNNERS (e.g. 'fit_dynamics') or a method of the model, "
+                "or be None (train the model itself with fit)"
             )
 
 
@@ -115,16 +118,6 @@ def model_class(name: str) -> type[WorldModel]:
     if name not in MODELS:
         raise ValueError(f"unknown world model {name!r}: choose one of {sorted(MODELS)}")
     return MODELS[name]
-
-
-def _base_id(env: gym.Env) -> str | None:
-    """The base env id under a pixel env, or ``None``."""
-    try:
-        from ccmbrl.envs import base_env_id
-
-        return base_env_id(env)
-    except (TypeError, ValueError):
-        return None
 
 
 class WorldModel(nn.Module):
@@ -401,10 +394,18 @@ class WorldModel(nn.Module):
         }
 
     # -- construction from an env ---------------------------------------------------------------
-    #: Constructor keywords that together make the latent layout: a caller who passes any of
-    #: them to :meth:`for_env` replaces the task's layout as a whole (the task's
-    #: ``position_dim`` next to a caller's ``configuration`` would contradict it).
-    layout_keys: frozenset[str] = frozenset()
+
+    @classmethod
+    def merge_task_defaults(
+        cls, defaults: dict[str, Any], kwargs: dict[str, Any]
+    ) -> dict[str, Any]:
+        """The constructor arguments of :meth:`for_env`: the task's defaults, then the caller's.
+
+        :param defaults: :meth:`task_defaults` of the env's task
+        :param kwargs: the caller's arguments (they win)
+        :return: the merged arguments
+        """
+        return {**defaults, **kwargs}
 
     @classmethod
     def task_defaults(cls, task: Any) -> dict[str, Any]:
@@ -473,13 +474,10 @@ class WorldModel(nn.Module):
         if isinstance(env, gym.Env):  # the task's facts first, the caller's arguments win
             from ccmbrl.tasks import TASKS
 
-            spec = env.unwrapped.spec
-            base = _base_id(env) or (spec.id if spec is not None else None)
+            base = base_env_id(env, default=None)
             task = TASKS.get(base or "")
             defaults = cls.task_defaults(task)
-            if cls.layout_keys & kwargs.keys():  # the caller's layout replaces the task's whole
-                defaults = {k: v for k, v in defaults.items() if k not in cls.layout_keys}
-            kwargs = {**defaults, **kwargs}
+            kwargs = cls.merge_task_defaults(defaults, kwargs)
             model = cls.for_spaces(obs_space, act_space, **kwargs)
             # what the model is for, so fit refuses data of another env or time step
             from ccmbrl.data import space_to_json

@@ -8,7 +8,7 @@ reconstructs every frame from its own code, so ``e`` is trained by reconstructio
 velocity half needs no learning at all. Dynamics, reward and termination are an inner
 :class:`~ccmbrl.models.MLP` on these latents, trained on detached codes (the decoupled recipe:
 the encoder never bends to make the dynamics easy, and the inner model can be refitted on cached
-latents in seconds with :meth:`FrameAE.fit_dynamics`, e.g. for a β sweep).
+latents in seconds with :func:`ccmbrl.recipes.fit_dynamics`, e.g. for a β sweep).
 
 The model is composed of parts (:mod:`ccmbrl.models.frame_parts`), one per option: the pixel
 pre-processing, the encoder (``encoder``), the position code (``circle``), the velocity coding
@@ -106,8 +106,6 @@ class FrameAE(WorldModel):
             "refit_dynamics_epochs": 100,
         }
     )
-
-    layout_keys = frozenset({"position_dim", "circle", "velocity", "configuration"})
 
     #: The inner dynamics' defaults: ReLU plans better on keypoint codes than SiLU and is cheaper,
     #: and a 64-wide reward head costs nothing in time-in-goal (docs/why-control.md §5).
@@ -210,10 +208,28 @@ class FrameAE(WorldModel):
         layout = chosen or frame_layout(getattr(task, "configuration", ()))
         return {**layout, "dynamics_kwargs": {"termination": bool(task.terminates)}}
 
+    @classmethod
+    def merge_task_defaults(
+        cls, defaults: dict[str, Any], kwargs: dict[str, Any]
+    ) -> dict[str, Any]:
+        """The task's defaults, then the caller's arguments; a caller who sets the code's shape
+        (``position_dim`` or ``configuration``) replaces the task's whole layout, which would
+        otherwise contradict it (the task's circle next to a caller's 4-D code).
+
+        :param defaults: :meth:`task_defaults` of the env's task
+        :param kwargs: the caller's arguments
+        :return: the merged arguments
+        """
+        if kwargs.keys() & {"position_dim", "configuration"}:
+            layout = {"position_dim", "circle", "velocity", "configuration"}
+            defaults = {k: v for k, v in defaults.items() if k not in layout}
+        return {**defaults, **kwargs}
+
     def recipe_stages(self, *, refit: bool = False) -> list[Stage]:
         """The decoupled recipe: ``"model"`` (the autoencoder and its dynamics, without the loss
-        plugins), then ``"dynamics"`` (:meth:`fit_dynamics` on the frozen codes, where the
-        plugins — e.g. the controllability regulariser — apply), with :attr:`train_defaults`.
+        plugins), then ``"dynamics"`` (:func:`ccmbrl.recipes.fit_dynamics` on the frozen codes,
+        where the plugins — e.g. the controllability regulariser — apply), with
+        :attr:`train_defaults`.
 
         :param refit: a refit of a trained model: ``refit_epochs`` / ``refit_dynamics_epochs``
         :return: the two stages
@@ -383,7 +399,8 @@ class FrameAE(WorldModel):
     def loss(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, Any]]:
         """Bernoulli cross-entropy of the three frames ``x_{t-1}, x_t, x_{t+1}`` reconstructed
         from their own codes (the encoder's objective; the dynamics are fitted on the frozen
-        codes by :meth:`fit_dynamics`, which :func:`ccmbrl.recipes.train_model` runs next).
+        codes by :func:`ccmbrl.recipes.fit_dynamics`, which :func:`~ccmbrl.recipes.train_model`
+        runs next).
 
         :param batch: ``obs``, ``action``, ``next_obs``
         :return: ``(loss, info)``
@@ -396,46 +413,6 @@ class FrameAE(WorldModel):
         recon = bce.flatten(1).sum(1).mean() / 3.0
         z = self.velocity_code(e[:, 0], e[:, 1])
         return recon, {"train/reconstruction": recon.item(), "_z": z}
-
-    def fit_dynamics(
-        self,
-        dataset: Any,
-        *,
-        epochs: int = 30,
-        batch_size: int = 256,
-        lr: float = 1e-3,
-        plugins: Sequence[Any] = (),
-        seed: int | None = None,
-        **fit_kwargs: Any,
-    ) -> list[dict[str, float]]:
-        """Refit the inner dynamics / reward model on the frozen encoder's cached latents: the
-        recipe's ``"dynamics"`` stage, run by :func:`ccmbrl.recipes.fit_dynamics` (the whole
-        dataset is encoded once, then ``fit`` trains the inner :class:`~ccmbrl.models.MLP`, with
-        plugins such as ``ControllabilityLoss`` applied to it as to any model). Cheap: seconds
-        for 15,000 transitions.
-
-        :param dataset: a ``TransitionDataset`` of this model's env
-        :param epochs: epochs of the inner fit
-        :param batch_size: its batch size
-        :param lr: its learning rate
-        :param plugins: loss plugins for the inner fit
-        :param seed: seed of the inner fit
-        :param fit_kwargs: further :func:`~ccmbrl.training.fit` arguments
-        :return: the inner fit's history
-        """
-        # kept for callers of the method; the training itself lives in the recipes
-        from ccmbrl.recipes import fit_dynamics
-
-        return fit_dynamics(
-            self,
-            dataset,
-            epochs=epochs,
-            batch_size=batch_size,
-            lr=lr,
-            plugins=plugins,
-            seed=seed,
-            **fit_kwargs,
-        )
 
 
 def frame_layout(configuration: Sequence[str]) -> dict[str, Any]:

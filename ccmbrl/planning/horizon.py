@@ -7,6 +7,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from ccmbrl.envs import base_env_id
 from ccmbrl.tasks import TASKS, Task
 
 __all__ = ["DEFAULT_HORIZON", "check_horizon", "resolve_horizon"]
@@ -45,7 +46,7 @@ def resolve_horizon(
     (``Protocol.horizon``) is passed as the explicit ``horizon``.
 
     :param env_or_task: an env (pixel or base; its time step is read), a
-        :class:`~ccmbrl.tasks.Task`, a base env id, or ``None`` (no task)
+        :class:`~ccmbrl.tasks.Task`, an env id (base or pixel), or ``None`` (no task)
     :param horizon: the explicit horizon, which wins (a whole number >= 1)
     :param dt: the time step in seconds (default: the env's, or the task's ``default_dt``)
     :return: horizon in steps
@@ -53,16 +54,10 @@ def resolve_horizon(
     if horizon is not None:
         return check_horizon(horizon)
     task = env_or_task if isinstance(env_or_task, Task) else None
-    if isinstance(env_or_task, str):
-        task = TASKS.get(env_or_task)
-    elif isinstance(env_or_task, gym.Env):
-        from ccmbrl.envs import base_env_id
-
-        try:
-            task = TASKS.get(base_env_id(env_or_task))
-        except ValueError:  # an env without a spec: no task to ask
-            task = None
-        if task is not None and dt is None:
+    if isinstance(env_or_task, (str, gym.Env)):
+        # an env without a spec, or an id without a record, has no task to ask
+        task = TASKS.get(base_env_id(env_or_task, default=None) or "")
+        if task is not None and dt is None and isinstance(env_or_task, gym.Env):
             dt = task.env_dt(env_or_task)
     elif env_or_task is not None and task is None:
         raise TypeError(

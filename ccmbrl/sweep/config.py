@@ -93,6 +93,21 @@ class SweepConfig:
     objective: str = "quadratic"
 
 
+def _record_protocol(env_id: str) -> str:
+    """The name of the protocol ``env_id``'s record names (what
+    :func:`ccmbrl.evaluation.default_protocol` returns), read off the record itself so that the
+    sweep settings load without the evaluation package (and torch)."""
+    from ccmbrl.envs import get_env_record
+
+    name = get_env_record(env_id).protocol
+    if name is None:
+        raise ValueError(
+            f"{env_id!r}'s env record names no default protocol: register it with "
+            "EnvRecord(..., protocol=name), or set the preset's eval_protocol"
+        )
+    return name
+
+
 #: Full-budget presets. Pendulum: the paper's dt = 0.1 (``env_kwargs``), planning horizon 10
 #: (1 s ahead), R = 0.01 (appendix), start hanging as the paper's code. Cart-pole: the PCC
 #: protocol (horizon 5, 50 steps; starts within ±π/16, see ``ccmbrl.evaluation``), R = 1
@@ -112,7 +127,7 @@ PRESETS: dict[str, SweepConfig] = {
         "ccmbrl/PixelCartPole-v1",
         batch_size=64,
         lr=1e-4,
-        eval_protocol="cartpole",
+        eval_protocol=_record_protocol("ccmbrl/PixelCartPole-v1"),
         n_starts=10,
         state_R=1.0,
         planner_kwargs={"num_samples": 200, "iterations": 4},
@@ -139,7 +154,7 @@ NAMED_PRESETS: dict[str, SweepConfig] = {
         lr=1e-3,
         planner="icem",
         planner_kwargs={"horizon": 20},
-        eval_protocol="pendulum-swingup",
+        eval_protocol=_record_protocol("ccmbrl/PixelPendulum-v1"),
         n_starts=10,
         eval_steps=50,
         objective="return",
