@@ -164,8 +164,7 @@ def instrument(agent: MPCAgent, timers: Timers) -> Callable[[], None]:
         )
 
     agent.train = timers.wrap("refit", timed_train)  # type: ignore[method-assign]
-    original_store = mpc_module.store_transitions
-    mpc_module.store_transitions = timers.wrap("buffer_store", original_store)
+    agent._store_step = timers.wrap("buffer_store", agent._store_step)  # type: ignore[method-assign]
     training.fit = timed_fit
     for name, fn in originals.items():
         setattr(training, name, timers.wrap(name, fn, nested=True))
@@ -177,7 +176,6 @@ def instrument(agent: MPCAgent, timers: Timers) -> Callable[[], None]:
         training._image_grid = original_grid
         for name, fn in originals.items():
             setattr(training, name, fn)
-        mpc_module.store_transitions = original_store
 
     return undo
 

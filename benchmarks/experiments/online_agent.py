@@ -9,6 +9,7 @@ import sys
 import time
 
 import gymnasium as gym
+import numpy as np
 import torch
 from stable_baselines3.common.evaluation import evaluate_policy
 
@@ -28,9 +29,15 @@ ev_env = gym.make(env_id)
 ev_env.reset(seed=123)
 t = time.perf_counter()
 n = int(os.environ.get("NEP", 10))
-mean, std = evaluate_policy(agent, ev_env, n_eval_episodes=n, deterministic=True)
+returns, _ = evaluate_policy(
+    agent, ev_env, n_eval_episodes=n, deterministic=True, return_episode_rewards=True
+)
 te = time.perf_counter() - t
+mean, std = float(np.mean(returns)), float(np.std(returns))
 print("training returns", [round(e["r"]) for e in agent.ep_info_buffer])
 print(
     f"{env_id} {steps} {kw} seed {seed}: return {mean:.1f} ± {std:.1f}; learn {tl:.0f} s, eval {te:.0f} s"
+)
+print(
+    json.dumps({"seed": seed, "returns": [float(r) for r in returns], "learn_s": tl, "eval_s": te})
 )
