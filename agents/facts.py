@@ -211,23 +211,10 @@ def env_base_id(env: Any) -> str | None:
     :param env: a Gymnasium env, an SB3 VecEnv or an env id
     :return: e.g. ``"Pendulum-v1"``
     """
-    try:
-        if isinstance(env, str):
-            return base_env_id(env) if env in gym.registry else None
-        if isinstance(env, VecEnv):
-            try:
-                found = env.get_attr("base_env_id", indices=[0])[0]
-            except AttributeError:
-                found = None
-            if found is None:
-                spec = env.get_attr("spec", indices=[0])[0]
-                found = None if spec is None else spec.kwargs.get("base_env_id") or spec.id
-            return found
-        if isinstance(env, gym.Env):
-            return base_env_id(env)
-    except (gym.error.Error, ValueError, TypeError, AttributeError, IndexError):
+    # base_env_id returns an unregistered id as it is; here it names no env to compare against
+    if isinstance(env, str) and env not in gym.registry:
         return None
-    return None
+    return base_env_id(env, default=None)
 
 
 def check_env_id(expected: str | None, env: Any, what: str) -> None:

@@ -1,40 +1,38 @@
 """Why the state MLP trained on uniform MountainCarContinuous data does not reach the flag
 (issue 17): its open-loop rollout of an energy-pumping policy (a = sign(v)) against the real env.
 
-    OMP_NUM_THREADS=1 python benchmarks/experiments/mountaincar_state_offline.py [N] [STEPS]
+    OMP_NUM_THREADS=1 python benchmarks/experiments/mountaincar_state_offline.py [data.n=N] [--steps STEPS]
+
+The MLP observes the true state (x, v) of N uniform transitions (seed 0) with its recipe; the
+one-step error is read on 2,000 held-out transitions (seed 1).
 """
 
-import sys
 import time
 
-import gymnasium as gym
 import numpy as np
 import torch
 
-import ccmbrl  # noqa: F401
-from ccmbrl.data import collect
-from ccmbrl.models import MLP
-from ccmbrl.recipes import train_model
-from ccmbrl.tasks import get_task
+from ccmbrl import experiment as xp
+
+SPEC = xp.ExperimentSpec(
+    env=xp.EnvSpec("ccmbrl/PixelMountainCarContinuous-v0"),
+    data=xp.DataSpec(n=15_000, held_out=2_000),
+    model=xp.ModelSpec("MLP", observation="features"),
+)
 
 torch.set_num_threads(1)
-N = int(sys.argv[1]) if len(sys.argv) > 1 else 15_000
-STEPS = int(sys.argv[2]) if len(sys.argv) > 2 else 150
-env = gym.make("ccmbrl/PixelMountainCarContinuous-v0")
-ds = collect(env, N, seed=0)
-sys.path.insert(0, "benchmarks")
-from bench_control import state_dataset  # noqa: E402
-
-sds = state_dataset(ds, "MountainCarContinuous-v0")
-torch.manual_seed(0)
-mlp = MLP.for_spaces(sds.observation_space, env.action_space,
-                     **MLP.task_defaults(get_task("MountainCarContinuous-v0")))  # fmt: skip
+parser = xp.spec_parser(SPEC, __doc__)
+parser.add_argument("--steps", type=int, default=150, help="longest real trajectory (steps)")
+spec, args = xp.spec_from_argv(parser)
+env = xp.make_env(spec)
+sds = xp.model_dataset(spec, xp.make_dataset(spec, env), env)
+mlp = xp.build_model(spec, env)
 t = time.perf_counter()
-train_model(mlp, sds, seed=0)
+xp.train(spec, mlp, sds)
 mlp.eval()
 print(f"trained {time.perf_counter() - t:.0f} s")
 # one-step error on held-out uniform transitions
-ho = state_dataset(collect(env, 2000, seed=1), "MountainCarContinuous-v0")
+ho = xp.model_dataset(spec, xp.make_dataset(spec, env, split="held_out"), env)
 with torch.no_grad():
     a = torch.as_tensor(np.asarray(ho.action), dtype=torch.float32).reshape(len(ho), -1)
     pred = mlp.transition(torch.as_tensor(ho.obs), a)
@@ -44,7 +42,7 @@ print("1-step |err| mean x, v:", err.mean(0).tolist(), " |delta| mean:", dv.mean
 # open-loop: a = sign(v) from the real trajectory, replayed through the model
 obs, info = env.reset(seed=0)
 s_true, acts = [info["state"].copy()], []
-for _ in range(STEPS):
+for _ in range(args.steps):
     act = np.array([1.0 if s_true[-1][1] >= 0 else -1.0], dtype=np.float32)
     obs, r, term, trunc, info = env.step(act)
     acts.append(act)

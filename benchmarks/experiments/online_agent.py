@@ -1,11 +1,12 @@
 """MPCAgent with its defaults on a Gymnasium env, then SB3's evaluate_policy.
 
-NEP=10 [SEED=0] python benchmarks/experiments/online_agent.py CartPole-v1 5000 ['{"json": "kwargs"}']
+python benchmarks/experiments/online_agent.py CartPole-v1 5000 ['{"json": "kwargs"}'] [--seed 0] [--episodes 10]
+
+The last line printed is a JSON object: ``{"seed", "returns", "learn_s", "eval_s"}``.
 """
 
+import argparse
 import json
-import os
-import sys
 import time
 
 import gymnasium as gym
@@ -16,11 +17,17 @@ from stable_baselines3.common.evaluation import evaluate_policy
 import ccmbrl  # noqa: F401  (registers the ccmbrl/ ids)
 from ccmbrl.agents import MPCAgent
 
+parser = argparse.ArgumentParser(description=__doc__)
+parser.add_argument("env_id", help="a Gymnasium id, e.g. CartPole-v1 or ccmbrl/PixelPendulum-v1")
+parser.add_argument("steps", type=int, help="env steps of agent.learn")
+parser.add_argument("kwargs", nargs="?", type=json.loads, default={},
+                    help='MPCAgent arguments as a JSON object, e.g. \'{"exploration_beta": 0}\'')  # fmt: skip
+parser.add_argument("--seed", type=int, default=0, help="the agent's seed")
+parser.add_argument("--episodes", type=int, default=10, help="evaluate_policy episodes")
+args = parser.parse_args()
+env_id, steps, kw, seed = args.env_id, args.steps, args.kwargs, args.seed
 torch.set_num_threads(1)
-env_id, steps = sys.argv[1], int(sys.argv[2])
-kw = json.loads(sys.argv[3]) if len(sys.argv) > 3 else {}
 t = time.perf_counter()
-seed = int(os.environ.get("SEED", 0))
 agent = MPCAgent("auto", env_id, seed=seed, verbose=0, **kw)
 print("horizon", agent.horizon, "planner", agent.planner, agent.policy.planner)
 agent.learn(steps)
@@ -28,9 +35,8 @@ tl = time.perf_counter() - t
 ev_env = gym.make(env_id)
 ev_env.reset(seed=123)
 t = time.perf_counter()
-n = int(os.environ.get("NEP", 10))
 returns, _ = evaluate_policy(
-    agent, ev_env, n_eval_episodes=n, deterministic=True, return_episode_rewards=True
+    agent, ev_env, n_eval_episodes=args.episodes, deterministic=True, return_episode_rewards=True
 )
 te = time.perf_counter() - t
 mean, std = float(np.mean(returns)), float(np.std(returns))

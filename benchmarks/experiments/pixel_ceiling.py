@@ -2,29 +2,35 @@
 from a pixel env's two-frame observation? No unsupervised encoder can do better than the
 information the frames hold, so this separates "the renderer hides it" from "the model misses it".
 
-python benchmarks/experiments/pixel_ceiling.py ccmbrl/PixelCartPole-v1 POOL EPOCHS
+python benchmarks/experiments/pixel_ceiling.py env.id=ccmbrl/PixelCartPole-v1 --pool POOL --epochs EPOCHS
 
 POOL: average-pooling factor of the frames (1: as rendered; 2: FrameAE's default downsample).
-Prints the held-out R² per state dimension after every epoch (15,000 uniform transitions to
-train, 2,000 others to test).
+Prints the held-out R² per state dimension after every epoch (the spec's data: 15,000 uniform
+transitions to train, 2,000 others to test; ``data.n`` / ``data.held_out`` change them).
 """
 
-import sys
 import time
 
-import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
 
-import ccmbrl  # noqa: F401  (registers the ccmbrl/ ids)
-from ccmbrl.data import collect
+from ccmbrl import experiment as xp
 
+SPEC = xp.ExperimentSpec(
+    env=xp.EnvSpec("ccmbrl/PixelCartPole-v1"),
+    data=xp.DataSpec(n=15_000, held_out=2_000),
+)
+
+parser = xp.spec_parser(SPEC, __doc__)
+parser.add_argument("--pool", type=int, default=1, help="average-pooling factor of the frames")
+parser.add_argument("--epochs", type=int, default=15, help="training epochs of the CNN")
+spec, args = xp.spec_from_argv(parser)
+pool, epochs = args.pool, args.epochs
 torch.set_num_threads(1)
 torch.manual_seed(0)
-env_id, pool, epochs = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
-env = gym.make(env_id)
-train, test = collect(env, 15_000, seed=0), collect(env, 2000, seed=1)
+env = xp.make_env(spec)
+train, test = xp.make_dataset(spec, env), xp.make_dataset(spec, env, split="held_out")
 
 
 def pixels_and_states(ds):

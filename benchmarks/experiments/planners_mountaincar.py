@@ -1,21 +1,32 @@
 """iCEM on MountainCarContinuous-v0's true dynamics (written out in torch) and its known reward.
 
 Checks that the task's planning facts (80-step horizon, ``Task.reward_fn``) can reach the flag
-before any model is learned; prints (return, steps) of 3 episodes per planner spec:
+before any model is learned; prints (return, steps) of 3 episodes per planner spec, each a JSON
+``ccmbrl.experiment.PlannerSpec`` (name iCEM, seed 0 and the task's horizon unless it sets them):
 
-python benchmarks/experiments/planners_mountaincar.py "dict(horizon=80)" "dict(horizon=30)"
+python benchmarks/experiments/planners_mountaincar.py '{"horizon": 80}' '{"horizon": 30}'
 """
 
-import sys
+import argparse
 import time
 
 import gymnasium as gym
 import numpy as np
 import torch
 
-from ccmbrl.planning import RewardObjective, make_planner
+from ccmbrl.experiment import PlannerSpec
+from ccmbrl.planning import RewardObjective, make_planner, resolve_horizon
 from ccmbrl.tasks import get_task
 
+parser = argparse.ArgumentParser(description=__doc__)
+parser.add_argument("planners", nargs="+", metavar="JSON",
+                    help='a planner spec per row, e.g. \'{"horizon": 80, "kwargs": '
+                         '{"num_samples": 500}}\'')  # fmt: skip
+args = parser.parse_args()
+try:
+    specs = [PlannerSpec.from_json(text) for text in args.planners]
+except ValueError as err:
+    parser.error(str(err))
 torch.set_num_threads(1)
 task = get_task("MountainCarContinuous-v0")
 
@@ -41,8 +52,9 @@ class TrueMountainCar:
 
 model = TrueMountainCar()
 env = gym.make("MountainCarContinuous-v0")
-for spec in sys.argv[1:]:
-    planner = make_planner("icem", seed=0, **eval(spec))  # noqa: S307 (a lab notebook)
+for text, spec in zip(args.planners, specs, strict=True):
+    planner = make_planner(spec.name, horizon=resolve_horizon(task, spec.horizon),
+                           seed=0 if spec.seed is None else spec.seed, **spec.kwargs)  # fmt: skip
     episodes, n, t = [], 0, time.perf_counter()
     for ep in range(3):
         obs, _ = env.reset(seed=ep)
@@ -57,4 +69,4 @@ for spec in sys.argv[1:]:
             if terminated:
                 break
         episodes.append((round(ret, 1), steps))
-    print(spec, episodes, f"{1000 * (time.perf_counter() - t) / n:.0f} ms/step", flush=True)
+    print(text, episodes, f"{1000 * (time.perf_counter() - t) / n:.0f} ms/step", flush=True)

@@ -1,47 +1,39 @@
-"""Planners on the StateOracle, PCC swing-up: the true reward (OBJ=ret, default) or the
-oracle's quadratic cost (OBJ=quad); DT sets the time step (default 0.1).
+"""Planners on the StateOracle, PCC swing-up (10 starts, 5 s episodes): the true reward
+(``protocol.objective=return``, the default) or the oracle's quadratic cost
+(``protocol.objective=quadratic``); ``env.kwargs.dt`` sets the time step (default 0.1). One row
+per ``--variant`` (a planner setting over the spec's iCEM at horizon 30):
 
-OBJ=quad python benchmarks/experiments/planners_oracle.py icem,horizon=30 cem,horizon=30,noise_beta=2.0
+python benchmarks/experiments/planners_oracle.py protocol.objective=quadratic \
+    --variant '{"planner.horizon": 30}' \
+    --variant '{"planner.name": "cem", "planner.horizon": 30, "planner.kwargs.noise_beta": 2.0}'
 """
 
-import os
-import sys
-import time
+import json
 
-import gymnasium as gym
 import numpy as np
 import torch
 
-from ccmbrl import evaluation as ev
-from ccmbrl.planning import RewardObjective, StateOracle, make_planner
+from ccmbrl import experiment as xp
+
+SPEC = xp.ExperimentSpec(
+    env=xp.EnvSpec("ccmbrl/PixelPendulum-v1", {"dt": 0.1}),
+    model=xp.ModelSpec(xp.ORACLE),
+    planner=xp.PlannerSpec("icem", horizon=30),
+    protocol=xp.ProtocolSpec("pendulum-swingup", n_starts=10),
+)
 
 torch.set_num_threads(1)
-dt = float(os.environ.get("DT", 0.1))
-steps = int(round(5.0 / dt))
-env = gym.make("ccmbrl/PixelPendulum-v1", dt=dt)
-prot = ev.get_protocol("pendulum-swingup")
-oracle = StateOracle(env=env)
-cost = (
-    RewardObjective(oracle)
-    if os.environ.get("OBJ", "ret") == "ret"
-    else ev.oracle_cost(oracle, env, prot)
-)
-for spec in sys.argv[1:]:
-    name, *kv = spec.split(",")
-    kw = {k: (float(v) if "." in v else int(v)) for k, v in (x.split("=") for x in kv)}
-    pl = make_planner(name, seed=0, **kw)
-    t = time.perf_counter()
-    r = ev.evaluate_control(
-        oracle,
-        env,
-        pl,
-        prot,
-        latent_fn=ev.oracle_latent_fn(oracle),
-        cost=cost,
-        steps=steps,
-        n_starts=10,
-    )
+parser = xp.spec_parser(SPEC, __doc__)
+spec, args = xp.spec_from_argv(parser)
+dt = spec.env.kwargs["dt"]
+# 5 s episodes at this time step, unless the command line sets them
+spec = spec.replace(protocol={"steps": spec.protocol.steps or int(round(5.0 / dt))})
+env = xp.make_env(spec)
+labels = args.variant or [json.dumps({"planner.name": spec.planner.name,
+                                      "planner.horizon": spec.planner.horizon})]  # fmt: skip
+for label, row in zip(labels, xp.variants_from_args(args, spec), strict=True):
+    r = xp.score(row, xp.build_model(row, env), env)
     print(
-        f"dt {dt} {os.environ.get('OBJ', 'ret')} {spec:50s} tig {r['time_in_goal']:.3f} ± {np.std(r['time_in_goal_per_start']):.2f}  {(time.perf_counter() - t) / steps / 10 * 1000:.1f} ms/step",
+        f"dt {dt} {row.protocol.objective} {label:50s} tig {r['time_in_goal']:.3f} ± {np.std(r['time_in_goal_per_start']):.2f}  {r['ms_per_action']:.1f} ms/step",
         flush=True,
     )

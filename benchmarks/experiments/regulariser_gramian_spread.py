@@ -2,10 +2,10 @@
 objective's floor (eps 1e-6), on each seed's held-out transitions.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/experiments/regulariser_gramian_spread.py \\
-        sweeps/frameae_n3000 0,4 0,0.001,0.01
+        sweeps/frameae_n3000 --seeds 0,4 --betas 0,0.001,0.01
 """
 
-import sys
+import argparse
 
 import numpy as np
 import torch
@@ -16,8 +16,15 @@ from ccmbrl.evaluation.diagnostics import _encode_means
 from ccmbrl.models import WorldModel
 from ccmbrl.models.actions import to_model_action
 
+parser = argparse.ArgumentParser(description=__doc__)
+parser.add_argument("out", help="the sweep folder (its data/ and models/)")
+parser.add_argument("--seeds", required=True, type=lambda s: [int(x) for x in s.split(",")],
+                    help="comma-separated seeds of the sweep, e.g. 0,4")  # fmt: skip
+parser.add_argument("--betas", required=True, type=lambda s: [float(x) for x in s.split(",")],
+                    help="comma-separated β values of its refits, e.g. 0,0.001,0.01")  # fmt: skip
+args = parser.parse_args()
+out, seeds, betas = args.out, args.seeds, args.betas
 torch.set_num_threads(1)
-out, seeds, betas = sys.argv[1], sys.argv[2].split(","), [float(b) for b in sys.argv[3].split(",")]
 for s in seeds:
     ds = TransitionDataset.load(f"{out}/data/eval_seed{s}")
     for b in betas:
