@@ -29,8 +29,7 @@ dt = spec.env.kwargs["dt"]
 # 5 s episodes at this time step, unless the command line sets them
 spec = spec.replace(protocol={"steps": spec.protocol.steps or int(round(5.0 / dt))})
 env = xp.make_env(spec)
-labels = args.variant or [json.dumps({"planner.name": spec.planner.name,
-                                      "planner.horizon": spec.planner.horizon})]  # fmt: skip
+labels = args.variant or [json.dumps(spec.planner.to_dict())]
 for label, row in zip(labels, xp.variants_from_args(args, spec), strict=True):
     r = xp.score(row, xp.build_model(row, env), env)
     print(
