@@ -1,12 +1,10 @@
 """FrameAE on 15k uniform pendulum transitions at dt 0.1: probe R², the code's circular fit, then
 swing-up time-in-goal for each ``--variant`` (planner settings).
 
-THREADS=1 python benchmarks/experiments/pixel_model.py 'model.kwargs={"dynamics_kwargs":
+OMP_NUM_THREADS=1 python benchmarks/experiments/pixel_model.py 'model.kwargs={"dynamics_kwargs":
     {"hidden": 128}}' model.epochs=15 model.dynamics_epochs=60 \
     --variant '{"planner.horizon": 20}' [--save fae.pt]
 """
-
-import os
 
 import numpy as np
 import torch
@@ -21,7 +19,7 @@ SPEC = xp.ExperimentSpec(
     protocol=xp.ProtocolSpec("pendulum-swingup", n_starts=10, steps=50),
 )
 
-torch.set_num_threads(int(os.environ.get("THREADS", 2)))
+torch.set_num_threads(1)
 parser = xp.spec_parser(SPEC, __doc__)
 parser.add_argument("--save", help="save the trained model here (input of pixel_dynamics.py)")
 spec, args = xp.spec_from_argv(parser)

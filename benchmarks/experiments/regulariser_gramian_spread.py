@@ -12,7 +12,7 @@ import torch
 
 from ccmbrl.control import log_det_gramian
 from ccmbrl.data import TransitionDataset
-from ccmbrl.evaluation.diagnostics import _encode_means
+from ccmbrl.evaluation import encode_means
 from ccmbrl.models import WorldModel
 from ccmbrl.models.actions import to_model_action
 
@@ -29,7 +29,7 @@ for s in seeds:
     ds = TransitionDataset.load(f"{out}/data/eval_seed{s}")
     for b in betas:
         m = WorldModel.load(f"{out}/models/seed{s}/beta{b:g}.pt").eval()
-        z = _encode_means(m, ds.obs[:2000])
+        z = encode_means(m, ds.obs[:2000])
         a = to_model_action(ds.action_space, ds.action[:2000])
         A, B = m.linearize(z, a)
         A, B = A.detach().double(), B.detach().double()

@@ -39,6 +39,7 @@ from ccmbrl.evaluation.controllers import (
 from ccmbrl.evaluation.controllers import LatentFn as LatentFn
 from ccmbrl.evaluation.diagnostics import (
     LinearProbe,
+    encode_means,
     fit_linear_probe,
     model_controllability,
     open_loop_latents,
@@ -62,6 +63,7 @@ from ccmbrl.evaluation.protocols import (
 
 __all__ = [
     "ProbeCallback",
+    "encode_means",
     "kstep_errors",
     "probe_r2",
     "PROTOCOLS",

@@ -36,7 +36,14 @@ __all__ = [
 ]
 
 
-def _encode_means(model: WorldModel, obs: torch.Tensor, batch_size: int = 512) -> torch.Tensor:
+def encode_means(model: WorldModel, obs: torch.Tensor, batch_size: int = 512) -> torch.Tensor:
+    """The encoder means of observations, in batches, without gradients.
+
+    :param model: the world model
+    :param obs: observations ``(N, ...)``
+    :param batch_size: observations encoded at a time (bounds the memory)
+    :return: latents ``(N, latent_dim)``
+    """
     with torch.no_grad():
         return torch.cat(
             [model.encode(obs[i : i + batch_size]).mean for i in range(0, len(obs), batch_size)]
@@ -65,7 +72,7 @@ def model_controllability(
         )
     idx = torch.randperm(n, generator=torch.Generator().manual_seed(seed))[:max_samples]
     obs, act = dataset.obs[idx], dataset.action[idx]
-    z = _encode_means(model, obs)
+    z = encode_means(model, obs)
     a = to_model_action(dataset.action_space, act).to(z.device)
     A, B = model.linearize(z, a)
     A, B = A.detach().double(), B.detach().double()
@@ -107,7 +114,7 @@ def fit_linear_probe(model: WorldModel, dataset: Any, *, max_samples: int = 4096
     if getattr(dataset, "state", None) is None:
         raise ValueError("the dataset has no true states: collect it with ccmbrl.data.collect")
     obs, states = dataset.obs[:max_samples], np.asarray(dataset.state[:max_samples])
-    z = _encode_means(model, obs).double().cpu().numpy()
+    z = encode_means(model, obs).double().cpu().numpy()
     X = np.concatenate([z, np.ones((len(z), 1))], 1)
     meta = getattr(dataset, "meta", None) or {}
     base = base_env_id(meta.get("base_env_id") or getattr(dataset, "env_id", None), default=None)
