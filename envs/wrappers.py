@@ -265,7 +265,15 @@ def reset_to_state(
     return obs, pixel._with_state(info)
 
 
-_RAISE = object()  # base_env_id's "no default given": raise when the id cannot be told
+class _Raise:
+    """base_env_id's "no default given": raise when the id cannot be told (a named sentinel, so
+    the signature reads the same in every process and in the API reference)."""
+
+    def __repr__(self) -> str:
+        return "<raise>"
+
+
+_RAISE = _Raise()
 
 
 def base_env_id(env: gym.Env | str | Any, *, default: Any = _RAISE) -> str | Any:
