@@ -330,6 +330,27 @@ def test_frame_ae_bad_arguments():
         FrameAE((2, 8, 8), 1, velocity="spin")
     with pytest.raises(ValueError, match="latent_dim=4 must be position_dim \\+ 1 = 3"):
         FrameAE((2, 8, 8), 1, position_dim=2, circle=True, velocity="angle", latent_dim=4)
+    for bad in (-1.0, float("inf"), True, "1"):
+        with pytest.raises(ValueError, match="recon_focus="):
+            FrameAE((2, 8, 8), 1, recon_focus=bad)
+
+
+def test_frame_ae_recon_focus_weights_pixels_by_their_error(pixel_data, tmp_path):
+    env, ds = pixel_data
+    batch = {k: torch.as_tensor(getattr(ds, k)[:8]) for k in ("obs", "next_obs", "action")}
+    plain = FrameAE.for_env(env, hidden=32, dynamics_kwargs={"hidden": 16})
+    torch.manual_seed(0)
+    focused = FrameAE.for_env(env, hidden=32, dynamics_kwargs={"hidden": 16}, recon_focus=2.0)
+    focused.load_state_dict(plain.state_dict())
+    assert "recon_focus" not in plain.config() and focused.config()["recon_focus"] == 2.0
+    loss_plain, loss_focused = plain.loss(batch)[0], focused.loss(batch)[0]
+    # the same weights, another loss: the error-weighted one puts more weight where it is larger
+    assert loss_focused.item() > loss_plain.item()
+    loss_focused.backward()
+    assert all(p.grad is not None for p in focused.encoder.parameters())
+    loaded = WorldModel.load(focused.save(tmp_path / "focus"))
+    assert loaded.recon_focus == 2.0
+    torch.testing.assert_close(loaded.loss(batch)[0], loss_focused.detach())
 
 
 # -- probes ---------------------------------------------------------------------------------------

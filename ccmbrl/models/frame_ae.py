@@ -87,6 +87,9 @@ class FrameAE(WorldModel):
         code gets one slot per coordinate (a number, or a unit 2-vector for an angle) and one
         velocity each (:class:`~ccmbrl.models.frame_parts.ConfigurationPosition`); it sets
         ``position_dim`` itself, and replaces ``circle`` and ``velocity`` (leave them unset)
+    :param recon_focus: ``γ`` of an error-weighted reconstruction loss: each pixel's
+        cross-entropy is weighted by ``|p − x|^γ`` (detached, mean weight 1 per frame), so the
+        gradient goes to the pixels the code does not yet explain; 0 (default): the plain loss
     """
 
     #: The recipe of :func:`ccmbrl.recipes.train_model`: 15 epochs of the autoencoder, then 60
@@ -128,8 +131,18 @@ class FrameAE(WorldModel):
         dynamics_kwargs: dict[str, Any] | None = None,
         keypoint_temperature: float = 10.0,
         configuration: Sequence[str] | None = None,
+        recon_focus: float = 0.0,
     ) -> None:
         obs_shape = tuple(int(s) for s in obs_shape)
+        if (
+            isinstance(recon_focus, bool)
+            or not isinstance(recon_focus, (int, float))
+            or not 0.0 <= float(recon_focus) < float("inf")
+        ):
+            raise ValueError(
+                f"recon_focus={recon_focus!r} must be a finite number >= 0 (0: the plain "
+                "reconstruction loss; e.g. 1 weights each pixel by its error)"
+            )
         if len(obs_shape) != 3 or obs_shape[0] < 2:
             raise ValueError(
                 f"obs_shape={obs_shape} must be (frames >= 2, H, W): FrameAE reads the velocity "
@@ -173,6 +186,7 @@ class FrameAE(WorldModel):
         self.dynamics_kwargs = {**self.dynamics_defaults, **(dynamics_kwargs or {})}
         self.keypoint_temperature = float(keypoint_temperature)
         self.configuration = configuration
+        self.recon_focus = float(recon_focus)
         self.downsample, self.blur, self.encoder_kind = int(downsample), float(blur), encoder
         self.frame_shape = pixels.frame_shape
         self.pixels = pixels
@@ -268,6 +282,7 @@ class FrameAE(WorldModel):
             "dynamics_kwargs": self.dynamics_kwargs,
             "keypoint_temperature": self.keypoint_temperature,
             **({"configuration": list(self.configuration)} if self.configuration else {}),
+            **({"recon_focus": self.recon_focus} if self.recon_focus else {}),
         }
 
     # -- codes ---------------------------------------------------------------------------------
@@ -410,6 +425,13 @@ class FrameAE(WorldModel):
         e = self._code(x)
         logits = self._frame_logits(e)
         bce = nn.functional.binary_cross_entropy_with_logits(logits, x, reduction="none")
+        if self.recon_focus:
+            # Why: a code that holds only the big part (the cart) already explains most pixels;
+            # weighting each pixel by its error (focal-loss style, mean weight 1 per frame) puts
+            # the gradient on the pixels the code does not yet explain (a thin pole's).
+            err = (torch.sigmoid(logits) - x).abs().detach() + 1e-3
+            w = err.pow(self.recon_focus)
+            bce = bce * (w / w.mean(-1, keepdim=True))
         recon = bce.flatten(1).sum(1).mean() / 3.0
         z = self.velocity_code(e[:, 0], e[:, 1])
         return recon, {"train/reconstruction": recon.item(), "_z": z}
