@@ -85,9 +85,10 @@ def test_loss_reports_every_term_and_z(name):
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
 
 
-def test_e2c_loss_terms():
+@pytest.mark.parametrize("architecture", ["auto", "frames"])
+def test_e2c_loss_terms(architecture):
     torch.manual_seed(0)
-    model = E2C(SMALL, 1, lam=0.45)
+    model = E2C(SMALL, 1, lam=0.45, architecture=architecture)
     _, info = model.loss(_batch(SMALL, 1))
     assert {"train/kl", "train/kl_transition"} <= set(info)
     assert info["train/kl"] >= 0 and info["train/kl_transition"] >= -1e-4
@@ -188,6 +189,35 @@ def test_bad_input(name):
         cls(SMALL, 1, architecture="resnet")
     with pytest.raises(ValueError, match="divisible by 8"):
         cls((2, 20, 20), 1, architecture="cartpole")
+
+
+def test_e2c_frames_architecture_is_frameae_code_under_e2c_objective(tmp_path):
+    torch.manual_seed(0)
+    env = gym.make("ccmbrl/PixelPendulum-v1")
+    model = E2C.for_env(env, architecture="frames")  # the pendulum's layout: a rotor
+    assert (model.latent_dim, model.frames.circle, model.frames.velocity) == (3, True, "angle")
+    assert E2C.for_env(env).architecture == "pendulum"  # the paper's stack ignores the layout
+    batch = _batch(env.observation_space.shape, 1, b=6)
+    q = model.encode(batch["obs"])
+    # the posterior mean is the frame code; one learned standard deviation per dimension
+    torch.testing.assert_close(q.loc, model.frames.encode(batch["obs"]).mean)
+    torch.testing.assert_close(q.scale, torch.exp(model.log_std).expand(6, 3))
+    e = model.encode_frames(batch["obs"][:, -1])
+    torch.testing.assert_close(e, q.loc[:, :2])
+    assert model.decode(q.loc).shape == (6, *env.observation_space.shape)
+    loss, info = model.loss(batch)
+    loss.backward()
+    assert all(p.grad is not None for p in model.frames.encoder.parameters())
+    assert model.log_std.grad is not None and model.trans[0].weight.grad is not None
+    loaded = WorldModel.load(model.save(tmp_path / "frames"))
+    assert loaded.config() == model.config() and loaded.config()["circle"] is True
+    torch.testing.assert_close(loaded.encode(batch["obs"]).loc, q.loc)
+    flat = E2C.for_env(env, architecture="frames", position_dim=4)  # the caller's layout wins
+    assert (flat.latent_dim, flat.frames.circle) == (8, False)
+    with pytest.raises(ValueError, match="latent_dim=2 must be 3 for architecture='frames'"):
+        E2C.for_env(env, architecture="frames", latent_dim=2)
+    with pytest.raises(TypeError, match="encode_frames needs architecture='frames'"):
+        E2C(SMALL, 1).encode_frames(batch["obs"][:, -1])
 
 
 def test_e2c_bad_options():

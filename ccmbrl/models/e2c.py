@@ -6,17 +6,27 @@ from collections.abc import Mapping
 from typing import Any
 
 import torch
+from torch import nn
 
 from ccmbrl.models.base import register_model
+from ccmbrl.models.frame_ae import FrameAE, frame_layout
 from ccmbrl.models.nets import (
+    ARCHITECTURES,
     ConvDecoder,
     ConvEncoder,
     ConvWorldModel,
+    bernoulli_nll,
     resolve_architecture,
     transition_mlp,
 )
 
 TRANSITION_FORMS = ("full", "rank1")
+#: E2C's architectures: the paper's conv stacks (``"auto"`` picks one by image size) and
+#: ``"frames"``, FrameAE's per-frame keypoint encoder and decoder under E2C's objective.
+E2C_ARCHITECTURES = (*ARCHITECTURES, "frames")
+#: The frame-code settings ``architecture="frames"`` takes from the env's configuration space
+#: (:func:`ccmbrl.models.frame_ae.frame_layout`).
+FRAME_LAYOUT_KEYS = ("position_dim", "circle", "velocity")
 JACOBIANS = ("model", "autograd")
 
 #: Per-architecture defaults (paper appendix and REFERENCE.md): latent size and the KL weight λ of
@@ -26,6 +36,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "pendulum": {"latent_dim": 2, "lam": 0.45},
     "cartpole": {"latent_dim": 4, "lam": 1.0},
     "generic": {"latent_dim": 4, "lam": 0.45},
+    "frames": {"lam": 0.45},  # the latent size follows from the frame code
 }
 
 
@@ -48,6 +59,18 @@ class E2C(ConvWorldModel):
         heads, as the paper's code) or ``"autograd"`` (the true Jacobians of :meth:`transition`)
     :param lam: weight λ of the transition KL (default: the preset, 0.45 for the pendulum)
     :param hidden: width of the transition MLP's two hidden layers
+    :param position_dim: ``architecture="frames"`` only: size of the per-frame position code
+        (``None``: from the env's configuration space, :func:`~ccmbrl.models.frame_ae.frame_layout`)
+    :param circle: ``"frames"`` only: the position code on the unit circle (a rotor)
+    :param velocity: ``"frames"`` only: ``"difference"`` or ``"angle"`` (as :class:`FrameAE`)
+
+    With ``architecture="frames"`` the posterior mean is FrameAE's code of the last two frames
+    (each frame encoded on its own by spatial-softmax keypoints; the velocity is the code's
+    frame difference or the angle turned), with a learned, state-independent posterior standard
+    deviation per latent dimension, and the decoder reconstructs the pooled, blurred frames from
+    the latent; E2C's objective (both reconstructions, the prior KL and the transition KL)
+    and its locally linear transition are unchanged. The frame parts are a
+    :class:`FrameAE` held as :attr:`frames` (its inner dynamics are unused).
     """
 
     #: The recipe of :func:`ccmbrl.recipes.train_model`: small batches and a large step, the only
@@ -66,12 +89,37 @@ class E2C(ConvWorldModel):
         jacobian: str = "model",
         lam: float | None = None,
         hidden: int = 100,
+        position_dim: int | None = None,
+        circle: bool = False,
+        velocity: str = "difference",
     ) -> None:
-        arch = resolve_architecture(architecture, tuple(obs_shape))
+        frames = None
+        if architecture == "frames":
+            # the inner dynamics of this FrameAE are never used: a minimal one
+            frames = FrameAE(
+                tuple(obs_shape),
+                action_dim,
+                position_dim=position_dim,
+                circle=circle,
+                velocity=velocity,
+                dynamics_kwargs={"hidden": 1, "layers": 1, "reward": False},
+            )
+            arch, n = "frames", frames.latent_dim
+            if latent_dim is not None and int(latent_dim) != n:
+                raise ValueError(
+                    f"latent_dim={latent_dim} must be {n} for architecture='frames' with "
+                    f"position_dim={frames.position_dim}, velocity={velocity!r} (the frame code's "
+                    "size): leave latent_dim unset"
+                )
+        else:
+            if architecture not in E2C_ARCHITECTURES:
+                raise ValueError(
+                    f"architecture={architecture!r} is unknown: choose one of {E2C_ARCHITECTURES}"
+                )
+            arch = resolve_architecture(architecture, tuple(obs_shape))
+            n = PRESETS[arch]["latent_dim"] if latent_dim is None else latent_dim
         preset = PRESETS[arch]
-        super().__init__(
-            obs_shape, action_dim, preset["latent_dim"] if latent_dim is None else latent_dim
-        )
+        super().__init__(obs_shape, action_dim, n)
         if transition_form not in TRANSITION_FORMS:
             raise ValueError(
                 f"transition_form={transition_form!r} is unknown: choose one of {TRANSITION_FORMS}"
@@ -84,8 +132,13 @@ class E2C(ConvWorldModel):
         self.architecture, self.transition_form, self.jacobian = arch, transition_form, jacobian
         self.lam, self.hidden = lam, int(hidden)
         n, m = self.latent_dim, self.action_dim
-        self.encoder = ConvEncoder(self.obs_shape, 2 * n, arch)
-        self.decoder = ConvDecoder(self.encoder, self.obs_shape, n, arch)
+        #: the frame parts of ``architecture="frames"`` (``None`` for the conv stacks)
+        self.frames = frames
+        if frames is None:
+            self.encoder = ConvEncoder(self.obs_shape, 2 * n, arch)
+            self.decoder = ConvDecoder(self.encoder, self.obs_shape, n, arch)
+        else:
+            self.log_std = nn.Parameter(torch.full((n,), -2.0))
         a_size = n * n if transition_form == "full" else 2 * n
         self.heads_sizes = (a_size, n * m, n)
         # starts near z' = z: A = I + small, B and o small
@@ -114,6 +167,10 @@ class E2C(ConvWorldModel):
         :param obs: ``(..., F, H, W)`` uint8 or float in [0, 1]
         :return: Normal with batch shape ``(..., n)``
         """
+        if self.frames is not None:
+            mean = self.frames.encode(obs).mean
+            std = torch.exp(self.log_std.clamp(-10.0, 5.0)).expand_as(mean)
+            return torch.distributions.Normal(mean, std, validate_args=False)
         out, lead = self._encoder_out(obs)
         mean, log_var = out.chunk(2, dim=-1)
         std = torch.exp(0.5 * log_var.clamp(-20.0, 10.0))
@@ -154,10 +211,18 @@ class E2C(ConvWorldModel):
         """
         x, x_next, a = self._loss_inputs(batch)
         b = x.shape[0]
-        # one encoder pass over o_t and o_{t+1} together (fewer, larger kernels)
-        q = self.encode(torch.cat([x, x_next]))
-        mu, mu_next = q.loc.split(b)
-        std, std_next = q.scale.split(b)
+        if self.frames is not None:
+            # the frames' own targets (pooled, blurred), each frame encoded once
+            px, px_next = self.frames.pixels(x), self.frames.pixels(x_next)
+            e = self.frames._code(torch.cat([px, px_next[:, -1:]], 1))
+            mu = self.frames.velocity_code(e[:, -3], e[:, -2])
+            mu_next = self.frames.velocity_code(e[:, -2], e[:, -1])
+            std = std_next = torch.exp(self.log_std.clamp(-10.0, 5.0)).expand_as(mu)
+        else:
+            # one encoder pass over o_t and o_{t+1} together (fewer, larger kernels)
+            q = self.encode(torch.cat([x, x_next]))
+            mu, mu_next = q.loc.split(b)
+            std, std_next = q.scale.split(b)
         z = mu + std * torch.randn_like(mu)
         A, B, o = self.dynamics(z)
         Bu_o = (B @ a.unsqueeze(-1)).squeeze(-1) + o
@@ -165,7 +230,11 @@ class E2C(ConvWorldModel):
         z_pred = (A @ z.unsqueeze(-1)).squeeze(-1) + Bu_o
         m_pred = (A @ mu.unsqueeze(-1)).squeeze(-1) + Bu_o
 
-        recon, pred = self._pixel_nll(z, z_pred, x, x_next)
+        if self.frames is not None:
+            logits = self.frames.frame_logits(torch.cat([z, z_pred]))
+            recon, pred = bernoulli_nll(logits[:b], px), bernoulli_nll(logits[b:], px_next)
+        else:
+            recon, pred = self._pixel_nll(z, z_pred, x, x_next)
         kl = (0.5 * (mu.square() + std.square() - 1.0) - torch.log(std)).sum(-1).mean()
         kl_trans = _kl_pushforward(m_pred, A, std, mu_next, std_next).mean()
         total = recon + pred + kl + self.lam * kl_trans
@@ -180,7 +249,73 @@ class E2C(ConvWorldModel):
             "jacobian": self.jacobian,
             "lam": self.lam,
             "hidden": self.hidden,
+            **(
+                {k: getattr(self.frames, k) for k in FRAME_LAYOUT_KEYS}
+                if self.frames is not None
+                else {}
+            ),
         }
+
+    # -- the frames architecture ---------------------------------------------------------------
+    @classmethod
+    def task_defaults(cls, task: Any) -> dict[str, Any]:
+        """The frame code's layout for the task's configuration space
+        (:func:`~ccmbrl.models.frame_ae.frame_layout`), used by ``architecture="frames"`` only.
+
+        :param task: the env's :class:`ccmbrl.tasks.Task` or ``None``
+        :return: keyword arguments
+        """
+        if task is None:
+            return {}
+        layout = frame_layout(getattr(task, "configuration", ()))
+        return {k: v for k, v in layout.items() if k in FRAME_LAYOUT_KEYS}
+
+    @classmethod
+    def merge_task_defaults(
+        cls, defaults: dict[str, Any], kwargs: dict[str, Any]
+    ) -> dict[str, Any]:
+        """The task's frame layout for ``architecture="frames"`` (a caller who sets
+        ``position_dim`` replaces the whole layout), nothing of it for the conv stacks.
+
+        :param defaults: :meth:`task_defaults` of the env's task
+        :param kwargs: the caller's arguments
+        :return: the merged arguments
+        """
+        if kwargs.get("architecture", "auto") != "frames" or "position_dim" in kwargs:
+            defaults = {k: v for k, v in defaults.items() if k not in FRAME_LAYOUT_KEYS}
+        return {**defaults, **kwargs}
+
+    def prepare(self, data: Mapping[str, torch.Tensor]) -> None:
+        """Set the frame parts' mean frame from the data (``"frames"``; the conv stacks need
+        nothing).
+
+        :param data: the dataset's tensors
+        """
+        if self.frames is not None:
+            self.frames.prepare(data)
+
+    def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
+        """Position codes ``(..., k)`` of single frames (``architecture="frames"`` only).
+
+        :param frames: frames ``(..., H, W)``
+        :return: codes
+        """
+        if self.frames is None:
+            raise TypeError(
+                f"architecture={self.architecture!r} encodes frame pairs, not single frames: "
+                "encode_frames needs architecture='frames'"
+            )
+        return self.frames.encode_frames(frames)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """Pixel probabilities in [0, 1] for latents ``(..., n)``.
+
+        :param z: latents
+        :return: ``(..., F, H, W)``
+        """
+        if self.frames is not None:
+            return self.frames.decode(z)
+        return super().decode(z)
 
 
 def _kl_pushforward(

@@ -325,12 +325,23 @@ class FrameAE(WorldModel):
         :return: probabilities
         """
         F = self.obs_shape[0]
+        probs = torch.sigmoid(self.frame_logits(z)).reshape(-1, F, *self.frame_shape)
+        return self.pixels.restore(probs).reshape(*z.shape[:-1], *self.obs_shape)
+
+    def frame_logits(self, z: torch.Tensor) -> torch.Tensor:
+        """Logits of the pre-processed frames (``pixels``: pooled, blurred, flattened) of the
+        observation whose latent is ``z``: the current frame from the position code, the
+        earlier ones from the position moved back by the velocity.
+
+        :param z: latents ``(..., latent_dim)``
+        :return: logits ``(..., F, pixels)``
+        """
+        F = self.obs_shape[0]
         e_now, vel = self.velocity_code.split(z)
         codes = torch.stack(
             [self.velocity_code.earlier(e_now, vel, F - 1 - i) for i in range(F)], -2
         )
-        probs = torch.sigmoid(self._frame_logits(codes)).reshape(-1, F, *self.frame_shape)
-        return self.pixels.restore(probs).reshape(*z.shape[:-1], *self.obs_shape)
+        return self._frame_logits(codes)
 
     # -- dynamics (the inner model) ------------------------------------------------------------
     def transition(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
