@@ -57,7 +57,6 @@ __all__ = [
     "ProtocolSpec",
     "build_model",
     "build_planner",
-    "episode_returns",
     "evaluate",
     "latent_fn",
     "make_controller",
@@ -902,41 +901,6 @@ def make_controller(
                              cost=cost)  # fmt: skip
 
 
-def episode_returns(
-    controller: Any,
-    env: gym.Env,
-    n_episodes: int,
-    seed: int,
-    max_steps: int | None = None,
-) -> dict[str, Any]:
-    """Episode returns of a controller from Gymnasium's own starts (the ``episodes`` protocol).
-
-    Episode ``i`` starts at ``env.reset(seed=seed + i)`` (the controller is reset with the same
-    seed) and runs until the env terminates or truncates (its time limit), or ``max_steps``.
-
-    :param controller: a controller
-    :param env: the env
-    :param n_episodes: episodes
-    :param seed: seed of the first episode
-    :param max_steps: longest episode (``None``: the env's own end)
-    :return: ``return`` (mean), ``return_std``, ``return_per_start``, ``lengths``, ``eval_s``
-    """
-    returns, lengths, t = [], [], time.perf_counter()
-    for i in range(n_episodes):
-        controller.reset(seed + i)
-        obs, info = env.reset(seed=seed + i)
-        ret, steps, done = 0.0, 0, False
-        while not done:
-            obs, reward, terminated, truncated, info = env.step(controller.act(obs, info))
-            ret, steps = ret + float(reward), steps + 1
-            done = terminated or truncated or (max_steps is not None and steps >= max_steps)
-        returns.append(ret)
-        lengths.append(steps)
-    return {"return": float(np.mean(returns)), "return_std": float(np.std(returns)),
-            "return_per_start": returns, "lengths": lengths,
-            "eval_s": time.perf_counter() - t}  # fmt: skip
-
-
 def evaluate(
     spec: ExperimentSpec,
     controller: Any,
@@ -952,7 +916,8 @@ def evaluate(
     :param env: the env
     :param seed: the run's seed (default: the spec's one seed)
     :param progress_bar: a bar over start states
-    :return: :func:`ccmbrl.evaluation.evaluate_controller`'s dict, or :func:`episode_returns`'
+    :return: :func:`ccmbrl.evaluation.evaluate_controller`'s dict, or
+        :func:`ccmbrl.evaluation.episode_returns`'
     """
     from ccmbrl import evaluation as ev
 
@@ -960,7 +925,7 @@ def evaluate(
     start_seed = _at(spec, seed) if p.seed is None else p.seed
     protocol = resolve_protocol(spec, env)
     if protocol is None:
-        return episode_returns(controller, env, p.n_starts or DEFAULT_EPISODES, start_seed,
+        return ev.episode_returns(controller, env, p.n_starts or DEFAULT_EPISODES, start_seed,
                                p.steps)  # fmt: skip
     return ev.evaluate_controller(controller, env, protocol, n_starts=p.n_starts, steps=p.steps,
                                   state_Q=p.state_Q, state_R=p.state_R, seed=start_seed,

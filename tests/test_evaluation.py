@@ -186,3 +186,23 @@ def test_prediction_error_survives_a_diverging_model(pendulum):
     model.transition = lambda z, a: z * float("inf")  # open loop blows up to inf/NaN
     res = ev.prediction_error(model, pendulum, k_max=2, n_trajectories=2, seed=0)
     assert res["pred_error_2"] == pytest.approx(math.log(2), rel=1e-3)  # NaN → uninformative 0.5
+
+
+def test_episode_returns_runs_gymnasiums_own_starts_and_refuses_no_episodes():
+    from ccmbrl.evaluation import episode_returns
+
+    class Push:  # always the same action: deterministic returns per start seed
+        def reset(self, seed=None):
+            self.seeds = [*getattr(self, "seeds", []), seed]
+
+        def act(self, obs, info):
+            return 1
+
+    env, push = gym.make("CartPole-v1"), Push()
+    out = episode_returns(push, env, 3, seed=7)
+    assert push.seeds == [7, 8, 9] and len(out["return_per_start"]) == 3
+    assert out["return"] == pytest.approx(np.mean(out["return_per_start"]))
+    assert out["lengths"] == [int(r) for r in out["return_per_start"]]  # CartPole: 1 per step
+    assert episode_returns(push, env, 1, seed=7, max_steps=2)["lengths"] == [2]
+    with pytest.raises(ValueError, match="n_episodes=0"):
+        episode_returns(push, env, 0, seed=0)

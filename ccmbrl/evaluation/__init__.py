@@ -17,6 +17,7 @@ Every name is importable from ``ccmbrl.evaluation`` itself.
 
 from ccmbrl.evaluation.control import (
     Rollout,
+    episode_returns,
     evaluate_control,
     evaluate_controller,
     run_episode,
@@ -79,6 +80,7 @@ __all__ = [
     "check_protocol",
     "default_protocol",
     "encoder_latent_fn",
+    "episode_returns",
     "evaluate_control",
     "evaluate_controller",
     "fit_linear_probe",

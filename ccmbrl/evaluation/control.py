@@ -10,6 +10,7 @@ the benchmarks and the examples all score through it, so their numbers agree.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -88,6 +89,47 @@ def run_episode(
         if terminated or truncated:
             break
     return Rollout(np.stack(states), np.asarray(actions), np.asarray(rewards), bool(terminated))
+
+
+def episode_returns(
+    controller: Controller,
+    env: gym.Env,
+    n_episodes: int,
+    seed: int,
+    max_steps: int | None = None,
+) -> dict[str, Any]:
+    """Episode returns of a controller from Gymnasium's own starts (the ``episodes`` protocol).
+
+    Episode ``i`` starts at ``env.reset(seed=seed + i)`` (the controller is reset with the same
+    seed) and runs until the env terminates or truncates (its time limit), or ``max_steps``.
+
+    :param controller: a :class:`Controller`
+    :param env: the env
+    :param n_episodes: episodes
+    :param seed: seed of the first episode
+    :param max_steps: longest episode (``None``: the env's own end)
+    :return: ``return`` (mean), ``return_std``, ``return_per_start``, ``lengths``, ``eval_s``
+    """
+    if int(n_episodes) <= 0:
+        raise ValueError(f"n_episodes={n_episodes} must be a positive number of episodes")
+    returns, lengths, t = [], [], time.perf_counter()
+    for i in range(n_episodes):
+        controller.reset(seed + i)
+        obs, info = env.reset(seed=seed + i)
+        ret, steps, done = 0.0, 0, False
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(controller.act(obs, info))
+            ret, steps = ret + float(reward), steps + 1
+            done = terminated or truncated or (max_steps is not None and steps >= max_steps)
+        returns.append(ret)
+        lengths.append(steps)
+    return {
+        "return": float(np.mean(returns)),
+        "return_std": float(np.std(returns)),
+        "return_per_start": returns,
+        "lengths": lengths,
+        "eval_s": time.perf_counter() - t,
+    }
 
 
 def run_mpc(
