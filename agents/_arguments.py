@@ -63,6 +63,7 @@ def check_arguments(
     tensorboard_log: Any = None,
     cost_Q: Any = 1.0,
     cost_R: Any = 0.01,
+    refit_growth: Any = 1.0,
 ) -> None:
     """Refuse ``MPCAgent`` arguments out of range, with the fix in the message.
 
@@ -82,6 +83,8 @@ def check_arguments(
     :param tensorboard_log: log root folder (a ``str`` or ``os.PathLike``), or ``None``
     :param cost_Q: latent weight of the quadratic cost (finite, positive semi-definite)
     :param cost_R: action weight of the quadratic cost (finite, positive semi-definite)
+    :param refit_growth: growth of the replay buffer between refits of the recipe's main stage
+        (a finite number >= 1.0)
     """
     check_beta(beta)
     check_cost_weight(cost_Q, "cost_Q")
@@ -94,6 +97,12 @@ def check_arguments(
         raise ValueError(
             f"learning_rate={learning_rate!r} must be a finite number > 0 (e.g. 1e-3), a "
             "schedule (a callable of the progress remaining), or None for the model's recipe"
+        )
+    if not (_is_real(refit_growth) and np.isfinite(refit_growth) and refit_growth >= 1.0):
+        raise ValueError(
+            f"refit_growth={refit_growth!r} must be a finite number >= 1.0: the factor by which "
+            "the replay buffer grows before the recipe's main stage is refitted again; use 1.0 "
+            "(the default) to refit every stage at every refit, or e.g. 1.25"
         )
     if tensorboard_log is not None and not isinstance(tensorboard_log, (str, os.PathLike)):
         raise ValueError(

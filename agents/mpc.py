@@ -73,6 +73,7 @@ CONSTRUCTOR_ATTRIBUTES = {
     "learning_starts": "learning_starts",
     "exploration_beta": "exploration_beta",
     "train_freq": "train_freq",
+    "refit_growth": "refit_growth",
     "n_epochs": "n_epochs",
     "batch_size": "batch_size",
     "buffer_size": "buffer_size",
@@ -89,6 +90,8 @@ _STATE = {
     *_COUNTERS,
     "_n_updates",
     "_last_fit_timestep",
+    "_last_main_fit_size",
+    "_stored_since_main_fit",
     "_current_progress_remaining",
     "start_time",
     "ep_info_buffer",
@@ -173,6 +176,17 @@ class MPCAgent(BaseAlgorithm):
         (white), 1 pink (default: on MountainCarContinuous-v0 white random actions never reach
         the flag and the agent never leaves the valley; pink ones do)
     :param train_freq: env steps between refits of the world model
+    :param refit_growth: how much the replay buffer must grow before the first (main) stage of
+        the model's recipe is refitted again (:meth:`~ccmbrl.models.WorldModel.recipe_stages`:
+        the whole model for most models, FrameAE's autoencoder), while the later stages
+        (FrameAE's latent dynamics, on the codes of the encoder as it is) are refitted every
+        ``train_freq`` steps: the main stage is refitted at the first refit where the buffer has
+        taken in ``(refit_growth − 1) ×`` the transitions it held at its last fit (a full buffer
+        counts the ones that replaced old ones). 1.0 (default): every refit fits every stage.
+        E.g. 1.25 makes the autoencoder's total cost linear in the env steps instead of
+        quadratic. The first fit always runs every stage; for a one-stage model a refit whose
+        main stage is not due fits nothing (logged as ``train/main_stage_refit`` 0, not counted
+        in ``train/n_updates``)
     :param n_epochs: epochs over the replay buffer per refit; ``None``: the model's recipe
     :param batch_size: minibatch size of ``fit``; ``None``: the model's recipe
     :param buffer_size: replay buffer capacity in transitions (memory-mapped on disk)
@@ -207,6 +221,7 @@ class MPCAgent(BaseAlgorithm):
         learning_starts: int = 400,
         exploration_beta: float = 1.0,
         train_freq: int = 200,
+        refit_growth: float = 1.0,
         n_epochs: int | None = None,
         batch_size: int | None = None,
         buffer_size: int = 100_000,
@@ -245,6 +260,7 @@ class MPCAgent(BaseAlgorithm):
             tensorboard_log=tensorboard_log,
             cost_Q=cost_Q,
             cost_R=cost_R,
+            refit_growth=refit_growth,
         )
         if tensorboard_log is not None:
             self.tensorboard_log = os.fspath(tensorboard_log)  # a str: the zip stores it as JSON
@@ -266,11 +282,17 @@ class MPCAgent(BaseAlgorithm):
         self.exploration_beta = check_exploration_beta(exploration_beta)
         self._explorer: ColoredActionSampler | None = None
         self.train_freq = int(train_freq)
+        self.refit_growth = float(refit_growth)
         self.n_epochs = None if n_epochs is None else int(n_epochs)
         self.batch_size = None if batch_size is None else int(batch_size)
         self.buffer_size = int(buffer_size)
         self._seed_dataset = dataset
         self._last_fit_timestep: int | None = None
+        #: transitions in the replay buffer at the last fit of the recipe's main stage (``None``:
+        #: none yet, or a zip written before ``refit_growth``: the next refit fits every stage)
+        self._last_main_fit_size: int | None = None
+        #: transitions stored in the replay buffer since that fit (a full buffer's included)
+        self._stored_since_main_fit = 0
         #: the last epoch's losses of the last refit (``loss``, and ``dynamics_loss`` for a
         #: decoupled model): what the ``learn(progress_bar=True)`` bar shows
         self._last_fit_losses: dict[str, float] = {}
@@ -398,18 +420,18 @@ class MPCAgent(BaseAlgorithm):
         :param dones: episode ends ``(n_envs,)``
         :param infos: the step's infos
         """
-        self.replay_buffer.extend(
-            step_transitions(
-                self.observation_space,
-                self.action_space,
-                self._last_obs,
-                actions,
-                new_obs,
-                rewards,
-                dones,
-                infos,
-            )
+        step = step_transitions(
+            self.observation_space,
+            self.action_space,
+            self._last_obs,
+            actions,
+            new_obs,
+            rewards,
+            dones,
+            infos,
         )
+        self.replay_buffer.extend(step)
+        self._stored_since_main_fit += int(step.batch_size[0])
         self._last_obs = new_obs
         self._last_episode_starts = dones
 
@@ -443,30 +465,56 @@ class MPCAgent(BaseAlgorithm):
     def train(self) -> None:
         """Refit the world model on the whole replay buffer with its recipe
         (:func:`ccmbrl.recipes.train_model`: ``fit`` for ``n_epochs`` epochs, then a decoupled
-        model's dynamics refit)."""
+        model's dynamics refit); with ``refit_growth > 1`` the main stage only where the buffer
+        has grown enough since its last fit (:meth:`main_stage_due`), the later stages always.
+        """
+        main = self.main_stage_due()
+        self.logger.record("train/main_stage_refit", int(main))
+        model = self.policy.world_model
+        if not main and len(model.recipe_stages(refit=True)) == 1:
+            self._last_fit_timestep = self.num_timesteps  # nothing due: the next in train_freq
+            return
         dataset = self.buffer_dataset()
         lr = float(self.lr_schedule(self._current_progress_remaining))
         self.policy.set_training_mode(True)
         history = train_model(
-            self.policy.world_model,
+            model,
             dataset,
             plugins=self.plugins,
             epochs=self.n_epochs,
             batch_size=self.batch_size,
             lr=lr,
             refit=self._n_updates > 0,
+            stages="all" if main else "later",
             seed=None if self.seed is None else self.seed + self._n_updates,
             device=str(self.device),
             progress_bar=self.verbose >= 2,
             logger=self.logger,
         )
         self.policy.set_training_mode(False)
-        self._last_fit_losses = last_losses(history)
+        # a refit of the later stages only keeps the main stage's last loss
+        self._last_fit_losses = {**self._last_fit_losses, **last_losses(history)}
         self._n_updates += 1
         self._last_fit_timestep = self.num_timesteps
+        if main:
+            self._last_main_fit_size = len(dataset)
+            self._stored_since_main_fit = 0
         self.logger.record("train/learning_rate", lr)
         self.logger.record("train/n_updates", self._n_updates)
         self.logger.record("train/buffer_size", len(dataset))
+
+    def main_stage_due(self) -> bool:
+        """Whether the next refit fits the main (first) stage of the model's recipe: always for
+        ``refit_growth=1.0`` and at the first fit; otherwise once the replay buffer has taken in
+        ``(refit_growth − 1) ×`` the transitions it held at the main stage's last fit.
+
+        :return: ``True`` when the main stage is due
+        """
+        last = self._last_main_fit_size
+        if self.refit_growth == 1.0 or self._n_updates == 0 or last is None:
+            return True
+        # a relative tolerance, so that e.g. 1.1 × 10 transitions is reached at 11
+        return last + self._stored_since_main_fit >= self.refit_growth * last * (1 - 1e-9)
 
     def _should_fit(self) -> bool:
         if self.num_timesteps < self.learning_starts:
@@ -854,6 +902,13 @@ class MPCAgent(BaseAlgorithm):
         if last_fit is not None:
             last_fit = _whole(last_fit, "_last_fit_timestep", label)
         self._last_fit_timestep = last_fit
+        main_size = saved.get("_last_main_fit_size")  # absent from older zips: the next refit
+        if main_size is not None:  # fits every stage
+            main_size = _whole(main_size, "_last_main_fit_size", label)
+        self._last_main_fit_size = main_size
+        self._stored_since_main_fit = _whole(
+            saved.get("_stored_since_main_fit", 0), "_stored_since_main_fit", label
+        )
         progress = saved.get("_current_progress_remaining", 1.0)
         if not (isinstance(progress, numbers.Real) and 0.0 <= float(progress) <= 1.0):
             raise ValueError(f"{label}: _current_progress_remaining={progress!r} is not in [0, 1]")

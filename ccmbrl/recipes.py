@@ -5,7 +5,8 @@ A model declares its recipe as ordered :class:`~ccmbrl.models.base.Stage` s
 (:meth:`WorldModel.recipe_stages <ccmbrl.models.WorldModel.recipe_stages>`, from its
 ``train_defaults``): one ``"model"`` stage for most models, ``"model"`` then ``"dynamics"`` for
 a decoupled model (:class:`~ccmbrl.models.FrameAE`: the autoencoder, then the latent dynamics on
-its frozen codes, with the loss plugins applied there). :func:`train_model` runs them in order;
+its frozen codes, with the loss plugins applied there). :func:`train_model` runs them in order
+(or, with ``stages="later"``, all but the first);
 :func:`fit_dynamics` is that second stage (``Stage(method="fit_dynamics")``, one of
 :data:`STAGE_RUNNERS`), so the models themselves never import the trainer.
 """
@@ -24,11 +25,23 @@ from ccmbrl import training
 from ccmbrl.data import TransitionDataset
 from ccmbrl.models.base import TRAIN_DEFAULTS, Stage, WorldModel
 
-__all__ = ["STAGE_RUNNERS", "Stage", "fit_dynamics", "recipe", "run_stage", "train_model"]
+__all__ = [
+    "STAGE_RUNNERS",
+    "TRAIN_MODEL_STAGES",
+    "Stage",
+    "fit_dynamics",
+    "recipe",
+    "run_stage",
+    "train_model",
+]
 
 #: Used for models that declare no ``train_defaults`` (the same dict as
 #: :data:`ccmbrl.models.base.TRAIN_DEFAULTS`).
 GENERIC = TRAIN_DEFAULTS
+
+#: The values of :func:`train_model`'s ``stages``: every stage of the recipe, or every stage but
+#: the first.
+TRAIN_MODEL_STAGES = ("all", "later")
 
 
 def recipe(model: WorldModel | type[WorldModel]) -> dict[str, Any]:
@@ -205,12 +218,14 @@ def train_model(
     lr: float | None = None,
     dynamics_epochs: int | None = None,
     refit: bool = False,
+    stages: str = "all",
     seed: int | None = None,
     progress_bar: bool = False,
     **fit_kwargs: Any,
 ) -> list[dict[str, float]]:
     """Train ``model`` on ``dataset`` with its recipe: every stage of
-    ``model.recipe_stages(refit=refit)`` in order (:func:`run_stage`); ``None`` keeps a default.
+    ``model.recipe_stages(refit=refit)`` in order (:func:`run_stage`), or only those after the
+    first (``stages="later"``); ``None`` keeps a default.
 
     :param model: the world model
     :param dataset: a ``TransitionDataset``
@@ -223,20 +238,36 @@ def train_model(
     :param refit: the model is already trained and this continues it on a grown dataset (the
         agent's refits): the recipe's ``refit_epochs`` / ``refit_dynamics_epochs`` apply where
         it has them (a warm-started autoencoder needs a few passes, not its first fit's 15)
+    :param stages: ``"all"`` (default): every stage; ``"later"``: every stage but the first, on
+        the model as it is (for a decoupled model: the latent dynamics refitted on the codes of
+        its current, unchanged encoder; for a one-stage model: nothing, an empty history).
+        ``epochs``, ``batch_size`` and ``lr`` then set nothing; ``MPCAgent(refit_growth=...)``
+        uses it to refit the first stage less often than the later ones
     :param seed: seed of every stage
     :param progress_bar: show progress bars
     :param fit_kwargs: further :func:`ccmbrl.training.fit` arguments (``tensorboard_log``, …),
         for the stages that take them (``Stage.fit_kwargs``)
     :return: the first stage's history, followed by each later stage's (keys prefixed
-        ``"<stage name>/"``, e.g. ``dynamics/``)
+        ``"<stage name>/"``, e.g. ``dynamics/``); with ``stages="later"`` the later stages'
+        only
     """
-    stages = _stages(model, bool(refit))
+    if stages not in TRAIN_MODEL_STAGES:
+        raise ValueError(
+            f'stages={stages!r} is not one of {list(TRAIN_MODEL_STAGES)}: pass "all" to run '
+            'every stage of the recipe, or "later" to run every stage but the first'
+        )
+    recipe_stages = _stages(model, bool(refit))
     first = {"epochs": epochs, "batch_size": batch_size, "lr": lr}
-    stages[0] = replace(stages[0], **{k: v for k, v in first.items() if v is not None})
+    recipe_stages[0] = replace(
+        recipe_stages[0], **{k: v for k, v in first.items() if v is not None}
+    )
     if dynamics_epochs is not None:
-        stages = [replace(s, epochs=dynamics_epochs) if s.name == "dynamics" else s for s in stages]
+        recipe_stages = [
+            replace(s, epochs=dynamics_epochs) if s.name == "dynamics" else s for s in recipe_stages
+        ]
+    start = 0 if stages == "all" else 1
     history: list[dict[str, float]] = []
-    for i, stage in enumerate(stages):
+    for i, stage in enumerate(recipe_stages[start:], start):
         h = run_stage(
             model,
             stage,
