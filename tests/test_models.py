@@ -218,6 +218,13 @@ def test_e2c_frames_architecture_is_frameae_code_under_e2c_objective(tmp_path):
         E2C.for_env(env, architecture="frames", latent_dim=2)
     with pytest.raises(TypeError, match="encode_frames needs architecture='frames'"):
         E2C(SMALL, 1).encode_frames(batch["obs"][:, -1])
+    fixed = E2C.for_env(env, architecture="frames", posterior_std=0.05)
+    assert "log_std" not in dict(fixed.named_parameters())  # a constant, not trained
+    torch.testing.assert_close(fixed.encode(batch["obs"]).scale, torch.full((6, 3), 0.05))
+    assert WorldModel.load(fixed.save(tmp_path / "fixed")).config()["posterior_std"] == 0.05
+    for bad in (0.0, -1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="posterior_std="):
+            E2C.for_env(env, architecture="frames", posterior_std=bad)
 
 
 def test_e2c_bad_options():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -63,6 +64,8 @@ class E2C(ConvWorldModel):
         (``None``: from the env's configuration space, :func:`~ccmbrl.models.frame_ae.frame_layout`)
     :param circle: ``"frames"`` only: the position code on the unit circle (a rotor)
     :param velocity: ``"frames"`` only: ``"difference"`` or ``"angle"`` (as :class:`FrameAE`)
+    :param posterior_std: ``"frames"`` only: a fixed posterior standard deviation of every
+        latent dimension; ``None``: a learned one per dimension
 
     With ``architecture="frames"`` the posterior mean is FrameAE's code of the last two frames
     (each frame encoded on its own by spatial-softmax keypoints; the velocity is the code's
@@ -92,7 +95,17 @@ class E2C(ConvWorldModel):
         position_dim: int | None = None,
         circle: bool = False,
         velocity: str = "difference",
+        posterior_std: float | None = None,
     ) -> None:
+        if posterior_std is not None and (
+            isinstance(posterior_std, bool)
+            or not isinstance(posterior_std, (int, float))
+            or not 0.0 < float(posterior_std) < float("inf")
+        ):
+            raise ValueError(
+                f"posterior_std={posterior_std!r} must be a finite number > 0 (e.g. 0.05), or "
+                "None for a learned one"
+            )
         frames = None
         if architecture == "frames":
             # the inner dynamics of this FrameAE are never used: a minimal one
@@ -138,7 +151,13 @@ class E2C(ConvWorldModel):
             self.encoder = ConvEncoder(self.obs_shape, 2 * n, arch)
             self.decoder = ConvDecoder(self.encoder, self.obs_shape, n, arch)
         else:
-            self.log_std = nn.Parameter(torch.full((n,), -2.0))
+            log_std = torch.full((n,), -2.0 if posterior_std is None else math.log(posterior_std))
+            # a fixed standard deviation is a buffer (saved, not trained)
+            if posterior_std is None:
+                self.log_std = nn.Parameter(log_std)
+            else:
+                self.register_buffer("log_std", log_std)
+        self.posterior_std = None if posterior_std is None else float(posterior_std)
         a_size = n * n if transition_form == "full" else 2 * n
         self.heads_sizes = (a_size, n * m, n)
         # starts near z' = z: A = I + small, B and o small
@@ -254,6 +273,7 @@ class E2C(ConvWorldModel):
                 if self.frames is not None
                 else {}
             ),
+            **({"posterior_std": self.posterior_std} if self.posterior_std is not None else {}),
         }
 
     # -- the frames architecture ---------------------------------------------------------------
