@@ -227,6 +227,21 @@ def test_e2c_frames_architecture_is_frameae_code_under_e2c_objective(tmp_path):
             E2C.for_env(env, architecture="frames", posterior_std=bad)
 
 
+@pytest.mark.parametrize("gradient", ["joint", "stop"])
+def test_e2c_transition_gradient_decides_whether_the_transition_terms_train_the_encoder(gradient):
+    batch = _batch(SMALL, 1, b=6)
+
+    def encoder_grads(lam):
+        torch.manual_seed(0)
+        model = E2C(SMALL, 1, architecture="frames", lam=lam, transition_gradient=gradient)
+        torch.manual_seed(1)  # the same posterior noise for both λ
+        model.loss(batch)[0].backward()
+        return torch.cat([p.grad.flatten() for p in model.frames.encoder.parameters()])
+
+    same = torch.allclose(encoder_grads(0.0), encoder_grads(100.0))
+    assert same is (gradient == "stop")
+
+
 def test_e2c_bad_options():
     with pytest.raises(ValueError, match="transition_form"):
         E2C(SMALL, 1, transition_form="diag")
@@ -234,6 +249,8 @@ def test_e2c_bad_options():
         E2C(SMALL, 1, jacobian="numeric")
     with pytest.raises(ValueError, match="lam"):
         E2C(SMALL, 1, lam=-1.0)
+    with pytest.raises(ValueError, match="transition_gradient='none' is unknown"):
+        E2C(SMALL, 1, transition_gradient="none")
 
 
 def test_decode_is_optional_and_every_built_in_model_has_a_decoder():

@@ -22,6 +22,9 @@ from ccmbrl.models.nets import (
 )
 
 TRANSITION_FORMS = ("full", "rank1")
+#: ``"joint"``: the transition terms train the encoder too (the paper's); ``"stop"``: they see
+#: its outputs as constants, so the encoder is trained by reconstruction and the prior alone.
+TRANSITION_GRADIENTS = ("joint", "stop")
 #: E2C's architectures: the paper's conv stacks (``"auto"`` picks one by image size) and
 #: ``"frames"``, FrameAE's per-frame keypoint encoder and decoder under E2C's objective.
 E2C_ARCHITECTURES = (*ARCHITECTURES, "frames")
@@ -66,6 +69,10 @@ class E2C(ConvWorldModel):
     :param velocity: ``"frames"`` only: ``"difference"`` or ``"angle"`` (as :class:`FrameAE`)
     :param posterior_std: ``"frames"`` only: a fixed posterior standard deviation of every
         latent dimension; ``None``: a learned one per dimension
+    :param transition_gradient: ``"joint"`` (the paper's: the prediction and transition-KL
+        terms also train the encoder) or ``"stop"`` (they see the encoder's outputs as
+        constants, and train the transition and the decoder only: the encoder is trained by
+        reconstruction and the prior, as FrameAE's, which keeps the state in the code)
 
     With ``architecture="frames"`` the posterior mean is FrameAE's code of the last two frames
     (each frame encoded on its own by spatial-softmax keypoints; the velocity is the code's
@@ -96,7 +103,13 @@ class E2C(ConvWorldModel):
         circle: bool = False,
         velocity: str = "difference",
         posterior_std: float | None = None,
+        transition_gradient: str = "joint",
     ) -> None:
+        if transition_gradient not in TRANSITION_GRADIENTS:
+            raise ValueError(
+                f"transition_gradient={transition_gradient!r} is unknown: choose one of "
+                f"{TRANSITION_GRADIENTS}"
+            )
         if posterior_std is not None and (
             isinstance(posterior_std, bool)
             or not isinstance(posterior_std, (int, float))
@@ -158,6 +171,7 @@ class E2C(ConvWorldModel):
             else:
                 self.register_buffer("log_std", log_std)
         self.posterior_std = None if posterior_std is None else float(posterior_std)
+        self.transition_gradient = transition_gradient
         a_size = n * n if transition_form == "full" else 2 * n
         self.heads_sizes = (a_size, n * m, n)
         # starts near z' = z: A = I + small, B and o small
@@ -243,11 +257,17 @@ class E2C(ConvWorldModel):
             mu, mu_next = q.loc.split(b)
             std, std_next = q.scale.split(b)
         z = mu + std * torch.randn_like(mu)
-        A, B, o = self.dynamics(z)
+        # the transition terms' view of the encoder: its outputs, or (``"stop"``) constants
+        zt, mut, stdt, mu_next, std_next = (
+            (z, mu, std, mu_next, std_next)
+            if self.transition_gradient == "joint"
+            else tuple(t.detach() for t in (z, mu, std, mu_next, std_next))
+        )
+        A, B, o = self.dynamics(zt)
         Bu_o = (B @ a.unsqueeze(-1)).squeeze(-1) + o
         # the same noise pushed through A: z' = A z + B a + o  ~  N(A μ + B a + o, A Σ Aᵀ)
-        z_pred = (A @ z.unsqueeze(-1)).squeeze(-1) + Bu_o
-        m_pred = (A @ mu.unsqueeze(-1)).squeeze(-1) + Bu_o
+        z_pred = (A @ zt.unsqueeze(-1)).squeeze(-1) + Bu_o
+        m_pred = (A @ mut.unsqueeze(-1)).squeeze(-1) + Bu_o
 
         if self.frames is not None:
             logits = self.frames.frame_logits(torch.cat([z, z_pred]))
@@ -255,7 +275,7 @@ class E2C(ConvWorldModel):
         else:
             recon, pred = self._pixel_nll(z, z_pred, x, x_next)
         kl = (0.5 * (mu.square() + std.square() - 1.0) - torch.log(std)).sum(-1).mean()
-        kl_trans = _kl_pushforward(m_pred, A, std, mu_next, std_next).mean()
+        kl_trans = _kl_pushforward(m_pred, A, stdt, mu_next, std_next).mean()
         total = recon + pred + kl + self.lam * kl_trans
         return total, self._loss_info(total, recon, pred, mu, kl=kl, kl_transition=kl_trans)
 
@@ -274,6 +294,11 @@ class E2C(ConvWorldModel):
                 else {}
             ),
             **({"posterior_std": self.posterior_std} if self.posterior_std is not None else {}),
+            **(
+                {"transition_gradient": self.transition_gradient}
+                if self.transition_gradient != "joint"
+                else {}
+            ),
         }
 
     # -- the frames architecture ---------------------------------------------------------------
