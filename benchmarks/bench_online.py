@@ -2,7 +2,7 @@
 with its default arguments, ``learn(N)``, one torch thread.
 
 Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_online.py [--steps 1000] [--seed 0]
-[--recipe-refits] [--quick]``; writes ``benchmarks/results/online.json``.
+[--recipe-refits] [--refit-growth G] [--quick]``; writes ``benchmarks/results/online.json``.
 
 Nothing in the library is edited: the benchmark wraps, on the agent it builds, the VecEnv's
 ``step`` (physics and rendering), ``predict`` (encoding and planning, once per MPC step), the
@@ -17,9 +17,11 @@ refit's split as the buffer grows. The training returns (``ep_info_buffer``) are
 they are seed-deterministic, so a change meant not to alter learning must leave them unchanged.
 
 ``--recipe-refits`` runs a second configuration in the same run, from the same seed: refits with
-the recipe's ``refit_epochs`` (FrameAE's ``train_defaults``: 3 autoencoder epochs) where the agent
-passes its ``n_epochs`` (15) today, and prints the ratio of the medians. It changes what the agent
-learns, so its training returns are printed next to the defaults'.
+the recipe's ``refit_epochs`` (FrameAE's ``train_defaults``) where the agent passes its
+``n_epochs``, and prints the ratio of the medians. ``--refit-growth G`` runs another, the agent
+with ``refit_growth=G`` (the autoencoder refitted only once the buffer has grown by ``G``), and
+prints the ratio of the ``learn`` wall times. Both change what the agent learns, so their
+training returns are printed next to the defaults'.
 """
 
 from __future__ import annotations
@@ -203,18 +205,21 @@ def recipe_refit_epochs(train_model: Callable[..., Any]) -> Callable[..., Any]:
     return wrapped
 
 
-def profile(steps: int, seed: int, recipe_refits: bool = False) -> dict[str, Any]:
+def profile(
+    steps: int, seed: int, recipe_refits: bool = False, refit_growth: float = 1.0
+) -> dict[str, Any]:
     """Build the default pixel agent, ``learn(steps)`` with the timers on, and summarise.
 
     :param steps: ``total_timesteps``
     :param seed: the agent's seed
     :param recipe_refits: refit with the recipe's ``refit_epochs`` (:func:`recipe_refit_epochs`)
         instead of the agent's ``n_epochs``: this changes what the agent learns
+    :param refit_growth: the agent's ``refit_growth`` (1.0: its default)
     :return: the figures (JSON-serialisable)
     """
     timers = Timers()
     t0 = time.perf_counter()
-    agent = MPCAgent(env=ENV_ID, seed=seed)
+    agent = MPCAgent(env=ENV_ID, seed=seed, refit_growth=refit_growth)
     setup_s = time.perf_counter() - t0
     undo = instrument(agent, timers)
     original_train_model = mpc_module.train_model
@@ -256,7 +261,13 @@ def profile(steps: int, seed: int, recipe_refits: bool = False) -> dict[str, Any
     return {
         "steps": steps,
         "seed": seed,
-        "config": "recipe refit_epochs" if recipe_refits else "agent defaults",
+        "config": (
+            "recipe refit_epochs"
+            if recipe_refits
+            else f"refit_growth={refit_growth:g}"
+            if refit_growth != 1.0
+            else "agent defaults"
+        ),
         "setup_s": setup_s,
         "learn_s": learn_s,
         "parts_s": parts,
@@ -333,6 +344,13 @@ def main() -> None:
         help="also run, after the defaults, refits with the recipe's refit_epochs (FrameAE: 3 "
         "autoencoder epochs instead of 15; changes what the agent learns) and compare",
     )
+    parser.add_argument(
+        "--refit-growth",
+        type=float,
+        default=None,
+        help="also run the agent with this refit_growth (e.g. 1.5: the autoencoder refitted "
+        "once the buffer has grown by 1.5x; changes what the agent learns) and compare",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     steps = 500 if args.quick else args.steps
@@ -355,6 +373,21 @@ def main() -> None:
             f"{ratio['refit_median']:.2f}x, autoencoder fit median "
             f"{ratio['autoencoder_fit_median']:.2f}x (the same seed; training returns above, "
             "the defaults' first)"
+        )
+    if args.refit_growth is not None:
+        result["refit_growth"] = grown = profile(steps, args.seed, refit_growth=args.refit_growth)
+        print()
+        report(grown)
+        base = result["defaults"]
+        result["refit_growth_speedup"] = {
+            "learn": base["learn_s"] / grown["learn_s"],
+            "autoencoder_fit_total": sum(r["autoencoder_fit_s"] for r in base["refits"])
+            / max(sum(r["autoencoder_fit_s"] for r in grown["refits"]), 1e-9),
+        }
+        print(
+            f"\ndefaults / refit_growth={args.refit_growth:g}: learn "
+            f"{result['refit_growth_speedup']['learn']:.2f}x, autoencoder fits in total "
+            f"{result['refit_growth_speedup']['autoencoder_fit_total']:.2f}x (the same seed)"
         )
     base = result["defaults"]
     result["summary"] = [  # the rows benchmarks/run_all.py shows
