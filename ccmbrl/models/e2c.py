@@ -22,8 +22,8 @@ from ccmbrl.models.nets import (
 )
 
 TRANSITION_FORMS = ("full", "rank1")
-#: ``"joint"``: the transition terms train the encoder too (the paper's); ``"stop"``: they see
-#: its outputs as constants, so the encoder is trained by reconstruction and the prior alone.
+#: ``"joint"``: every term trains the encoder (the paper's); ``"stop"``: the prior, prediction
+#: and transition terms see its outputs as constants, so it is trained by reconstruction alone.
 TRANSITION_GRADIENTS = ("joint", "stop")
 #: E2C's architectures: the paper's conv stacks (``"auto"`` picks one by image size) and
 #: ``"frames"``, FrameAE's per-frame keypoint encoder and decoder under E2C's objective.
@@ -69,10 +69,11 @@ class E2C(ConvWorldModel):
     :param velocity: ``"frames"`` only: ``"difference"`` or ``"angle"`` (as :class:`FrameAE`)
     :param posterior_std: ``"frames"`` only: a fixed posterior standard deviation of every
         latent dimension; ``None``: a learned one per dimension
-    :param transition_gradient: ``"joint"`` (the paper's: the prediction and transition-KL
-        terms also train the encoder) or ``"stop"`` (they see the encoder's outputs as
-        constants, and train the transition and the decoder only: the encoder is trained by
-        reconstruction and the prior, as FrameAE's, which keeps the state in the code)
+    :param transition_gradient: ``"joint"`` (the paper's: every term of the bound trains the
+        encoder) or ``"stop"`` (the prior KL, the prediction and the transition KL see the
+        encoder's outputs as constants and train the transition, the decoder and the posterior
+        spread only: the encoder is trained by reconstruction alone, as FrameAE's, which keeps
+        the state in the code)
 
     With ``architecture="frames"`` the posterior mean is FrameAE's code of the last two frames
     (each frame encoded on its own by spatial-softmax keypoints; the velocity is the code's
@@ -274,7 +275,10 @@ class E2C(ConvWorldModel):
             recon, pred = bernoulli_nll(logits[:b], px), bernoulli_nll(logits[b:], px_next)
         else:
             recon, pred = self._pixel_nll(z, z_pred, x, x_next)
-        kl = (0.5 * (mu.square() + std.square() - 1.0) - torch.log(std)).sum(-1).mean()
+        # ``"stop"``: the prior pulls the velocity half towards 0, which folds the code's angle,
+        # so it too sees the encoder's mean as a constant
+        kl_mu = mu if self.transition_gradient == "joint" else mut
+        kl = (0.5 * (kl_mu.square() + std.square() - 1.0) - torch.log(std)).sum(-1).mean()
         kl_trans = _kl_pushforward(m_pred, A, stdt, mu_next, std_next).mean()
         total = recon + pred + kl + self.lam * kl_trans
         return total, self._loss_info(total, recon, pred, mu, kl=kl, kl_transition=kl_trans)
