@@ -31,6 +31,8 @@ E2C_ARCHITECTURES = (*ARCHITECTURES, "frames")
 #: The frame-code settings ``architecture="frames"`` takes from the env's configuration space
 #: (:func:`ccmbrl.models.frame_ae.frame_layout`).
 FRAME_LAYOUT_KEYS = ("position_dim", "circle", "velocity")
+#: The further frame-code settings ``architecture="frames"`` stores (``config``).
+FRAME_CODE_KEYS = (*FRAME_LAYOUT_KEYS, "velocity_scale")
 JACOBIANS = ("model", "autograd")
 
 #: Per-architecture defaults (paper appendix and REFERENCE.md): latent size and the KL weight λ of
@@ -67,6 +69,9 @@ class E2C(ConvWorldModel):
         (``None``: from the env's configuration space, :func:`~ccmbrl.models.frame_ae.frame_layout`)
     :param circle: ``"frames"`` only: the position code on the unit circle (a rotor)
     :param velocity: ``"frames"`` only: ``"difference"`` or ``"angle"`` (as :class:`FrameAE`)
+    :param velocity_scale: ``"frames"`` only: scale of the velocity in the latent (as
+        :class:`FrameAE`); with the isotropic latent cost ``|z − z_g|²`` it sets how much the
+        planner weighs the velocity against the position
     :param posterior_std: ``"frames"`` only: a fixed posterior standard deviation of every
         latent dimension; ``None``: a learned one per dimension
     :param transition_gradient: ``"joint"`` (the paper's: every term of the bound trains the
@@ -105,6 +110,7 @@ class E2C(ConvWorldModel):
         velocity: str = "difference",
         posterior_std: float | None = None,
         transition_gradient: str = "joint",
+        velocity_scale: float = 4.0,
     ) -> None:
         if transition_gradient not in TRANSITION_GRADIENTS:
             raise ValueError(
@@ -129,6 +135,7 @@ class E2C(ConvWorldModel):
                 position_dim=position_dim,
                 circle=circle,
                 velocity=velocity,
+                velocity_scale=velocity_scale,
                 dynamics_kwargs={"hidden": 1, "layers": 1, "reward": False},
             )
             arch, n = "frames", frames.latent_dim
@@ -293,7 +300,7 @@ class E2C(ConvWorldModel):
             "lam": self.lam,
             "hidden": self.hidden,
             **(
-                {k: getattr(self.frames, k) for k in FRAME_LAYOUT_KEYS}
+                {k: getattr(self.frames, k) for k in FRAME_CODE_KEYS}
                 if self.frames is not None
                 else {}
             ),
