@@ -242,6 +242,19 @@ def test_e2c_transition_gradient_decides_whether_the_transition_terms_train_the_
     assert same is (gradient == "stop")
 
 
+def test_e2c_frames_regulariser_reaches_the_encoder_even_with_stopped_transition_terms():
+    from ccmbrl.losses import ControllabilityLoss
+
+    torch.manual_seed(0)
+    model = E2C(SMALL, 1, architecture="frames", transition_gradient="stop", posterior_std=0.05)
+    batch = _batch(SMALL, 1, b=6)
+    _, info = model.loss(batch)
+    penalty, _ = ControllabilityLoss(beta=1.0)(model, batch, info["_z"])
+    penalty.backward()  # the regulariser alone: through A(z), B(z) at the encoder's means
+    grads = [p.grad for p in model.frames.encoder.parameters()]
+    assert any(g is not None and g.abs().sum() > 0 for g in grads)
+
+
 def test_e2c_bad_options():
     with pytest.raises(ValueError, match="transition_form"):
         E2C(SMALL, 1, transition_form="diag")
