@@ -210,14 +210,17 @@ class E2C(ConvWorldModel):
         """
         if self.frames is not None:
             mean = self.frames.encode(obs).mean
-            std = torch.exp(self.log_std.clamp(-10.0, 5.0)).expand_as(mean)
-            return torch.distributions.Normal(mean, std, validate_args=False)
+            return torch.distributions.Normal(mean, self._frame_std(mean), validate_args=False)
         out, lead = self._encoder_out(obs)
         mean, log_var = out.chunk(2, dim=-1)
         std = torch.exp(0.5 * log_var.clamp(-20.0, 10.0))
         return torch.distributions.Normal(
             mean.reshape(*lead, -1), std.reshape(*lead, -1), validate_args=False
         )
+
+    def _frame_std(self, like: torch.Tensor) -> torch.Tensor:
+        """The frames architecture's state-independent posterior spread, shaped like ``like``."""
+        return torch.exp(self.log_std.clamp(-10.0, 5.0)).expand_as(like)
 
     def transition(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Next-latent mean ``A(z) z + B(z) a + o(z)``.
@@ -258,7 +261,7 @@ class E2C(ConvWorldModel):
             e = self.frames._code(torch.cat([px, px_next[:, -1:]], 1))
             mu = self.frames.velocity_code(e[:, -3], e[:, -2])
             mu_next = self.frames.velocity_code(e[:, -2], e[:, -1])
-            std = std_next = torch.exp(self.log_std.clamp(-10.0, 5.0)).expand_as(mu)
+            std = std_next = self._frame_std(mu)
         else:
             # one encoder pass over o_t and o_{t+1} together (fewer, larger kernels)
             q = self.encode(torch.cat([x, x_next]))
