@@ -22,7 +22,7 @@ from ccmbrl.models import E2C
 def step_seconds(plugin, batch, steps: int) -> float:
     """Median seconds of one optimisation step with (or without) ``plugin``."""
     torch.manual_seed(0)
-    model = E2C((2, 48, 48), 1)
+    model = E2C((2, 48, 48), 1, architecture="auto")  # the paper's conv stack
     opt = torch.optim.Adam(model.parameters(), lr=3e-4, foreach=True)
     times = []
     for _ in range(steps + 2):

@@ -1,7 +1,8 @@
 """Planner speed: ms per action of each ccmbrl planner on the E2C pendulum model, vs torchrl.
 
-The E2C pendulum model (``E2C.for_env("ccmbrl/PixelPendulum-v1")``, untrained: timing does not
-depend on the weights) plans one action from a latent. CEM is the issue's configuration (500
+The E2C pendulum model with the paper's conv stack (``E2C.for_env("ccmbrl/PixelPendulum-v1",
+architecture="auto")``, untrained: timing does not depend on the weights) plans one action from a
+latent. CEM is the issue's configuration (500
 samples × horizon 10 × 5 iterations, 50 elites); the other planners use 500 samples / horizon 10
 (iLQR: 10 iterations). The baseline is torchrl's ``CEMPlanner`` on the same ``transition`` and cost
 (wrapped as a ``ModelBasedEnvBase``), in the same run and thread setting. Targets: CEM ≥ 3× faster
@@ -126,7 +127,8 @@ def model_description(label: str, model: WorldModel) -> str:
     """One line naming the timed model."""
     if label == "e2c":
         return (
-            f"E2C.for_env({ENV_ID!r}) untrained, latent {model.latent_dim}, hidden {model.hidden}"
+            f'E2C.for_env({ENV_ID!r}, architecture="auto") untrained, '
+            f"latent {model.latent_dim}, hidden {model.hidden}"
         )
     return f"LatentMLP ReLU 2x64, latent {model.latent_dim}"
 
@@ -225,7 +227,7 @@ def main() -> None:
     warmup = 2 if args.quick else 5
 
     space = gym.make(ENV_ID).action_space
-    models = {"e2c": E2C.for_env(ENV_ID).eval(), "mlp": LatentMLP(2, 1)}
+    models = {"e2c": E2C.for_env(ENV_ID, architecture="auto").eval(), "mlp": LatentMLP(2, 1)}
     sections = {}
     for label, model in models.items():
         print(f"-- {label}: {model_description(label, model)}")

@@ -1,4 +1,5 @@
-"""fit() samples/s for E2C-pendulum at batch 256 vs a naive training step written plainly here.
+"""fit() samples/s for E2C-pendulum (the paper's conv stack) at batch 256 vs a naive training
+step written plainly here.
 
 Run: ``.venv/bin/python benchmarks/bench_training.py [--quick]``; writes
 ``benchmarks/results/training.json``. Both are measured in the same run on the same data and model
@@ -32,7 +33,7 @@ from ccmbrl.training import fit
 def naive_samples_per_s(ds, batch_size: int, steps: int) -> float:
     """A plain loop: float32 copy of the data, per-sample Python batching, default Adam."""
     torch.manual_seed(0)
-    model = E2C.for_env("ccmbrl/PixelPendulum-v1")
+    model = E2C.for_env("ccmbrl/PixelPendulum-v1", architecture="auto")
     opt = torch.optim.Adam(model.parameters(), lr=3e-4)
     obs = ds.obs.float() / 255.0
     nxt = ds.next_obs.float() / 255.0
@@ -55,7 +56,9 @@ def naive_samples_per_s(ds, batch_size: int, steps: int) -> float:
 
 def fit_samples_per_s(ds, batch_size: int, memory_format=nets.MEMORY_FORMAT) -> float:
     torch.manual_seed(0)
-    model = nets.set_memory_format(E2C.for_env("ccmbrl/PixelPendulum-v1"), memory_format)
+    model = nets.set_memory_format(
+        E2C.for_env("ccmbrl/PixelPendulum-v1", architecture="auto"), memory_format
+    )
     t0 = time.perf_counter()
     fit(model, ds, epochs=1, batch_size=batch_size, seed=0, log_images=False)
     return len(ds) / (time.perf_counter() - t0)

@@ -459,7 +459,8 @@ def write_report(
     run: Mapping[str, Any] | None = None,
     figures: Mapping[str, str | os.PathLike] | None = None,
 ) -> dict[str, Path]:
-    """Write ``results.csv``, ``summary.md`` and (with two β or more) ``beta_sweep.png``.
+    """Write ``results.csv``, ``summary.md``, (with two β or more) ``beta_sweep.png`` and (with
+    β = 0 and per-start time-in-goal) ``paired.png``, the paired differences' intervals.
 
     Only from what it is given: the rows (each with its own ``train_s`` / ``eval_s``), the
     settings that produced them, and what the caller says about the run.
@@ -493,17 +494,23 @@ def write_report(
         "",
     ]
     if any(r["beta"] > 0 for r in rows) and any(r["beta"] == 0.0 for r in rows):
+        panels = {}
         for metric in ("time_in_goal", "return"):
             if not any(f"{metric}_per_start" in r for r in rows):
                 continue
+            panels[metric] = paired_summary(rows, metric)
             lines += [
                 f"Paired against β = 0 ({metric}: x_β − x_0 on the same seed and start state; "
                 "mean and IQM with two-level bootstrap 95% intervals; verdict from the interval "
                 "of the mean):",
                 "",
-                paired_table(paired_summary(rows, metric), metric),
+                paired_table(panels[metric], metric),
                 "",
             ]
+        if "time_in_goal" in panels:  # the interval figure of the claim the sweep tests
+            paths["paired"] = plot_paired(
+                {"time in goal": panels["time_in_goal"]}, out / "paired.png", title=title
+            )
     if oracle:
         lines += [
             "Reference (StateOracle: true-state latent, same planner and protocol): "
@@ -535,6 +542,8 @@ def write_report(
     if settings is not None:
         lines += ["Settings of every cell: `" + json.dumps(dict(settings)) + "`", ""]
     shown = {"β sweep": paths["figure"]} if "figure" in paths else {}
+    if "paired" in paths:
+        shown["paired Δ time in goal vs β = 0"] = paths["paired"]
     shown.update(figures or {})
     if shown:
         for name, path in shown.items():

@@ -182,10 +182,8 @@ def test_set_parameters_reads_an_agent_zip(agent_zip):
         planner_kwargs=dict(num_samples=8, num_elites=2, iterations=1),
         device="cpu",
     )  # fmt: skip (seed 1: other initial weights)
-    first = next(iter(agent.world_model.state_dict()))
-    assert not torch.equal(
-        agent.world_model.state_dict()[first], reference.world_model.state_dict()[first]
-    )
+    mine, theirs = agent.world_model.state_dict(), reference.world_model.state_dict()
+    assert any(not torch.equal(mine[k], theirs[k]) for k in mine)
     agent.set_parameters(str(agent_zip))
     _same_weights(agent, reference)
 

@@ -156,7 +156,7 @@ def test_policy_as_class_and_instance() -> None:
     assert agent.world_model is model and isinstance(agent.policy, MPCPolicy)
     agent = _agent(policy=E2C, policy_kwargs=dict(latent_dim=3))
     assert agent.world_model.latent_dim == 3
-    assert "world_model.encoder" in "".join(agent.policy.state_dict())
+    assert "world_model.frames.encoder" in "".join(agent.policy.state_dict())
 
 
 def test_beta_shorthand_and_plugins() -> None:

@@ -177,6 +177,28 @@ def test_sweep_budget_flags_reach_the_config(capsys, tmp_path, monkeypatch):
     assert (seen["config"].batch_size, seen["config"].lr) == (32, 2e-3)
 
 
+def test_sweep_paper_preset_is_scratch_and_model_kwargs_add_to_it(capsys, tmp_path, monkeypatch):
+    import ccmbrl.sweep as sweep
+
+    seen = {}
+
+    def fake_run_sweep(env_id, betas, **kwargs):
+        seen.update(kwargs, env_id=env_id)
+        return {"summary": [], "paths": {}, "reused": 0, "cells": 2, "wall_s": 1.0}
+
+    monkeypatch.setattr(sweep, "run_sweep", fake_run_sweep)
+    code, _, err = run(
+        capsys, "sweep", "--preset", "paper", "--betas", "0,0.5", "--out", str(tmp_path / "s"),
+        "--model-kwarg", "velocity_scale=2.0", "-q",
+    )  # fmt: skip
+    assert code == 0, err
+    assert seen["protocol"] == "scratch" and seen["env_id"] == "ccmbrl/PixelPendulum-v1"
+    kwargs = seen["config"].model_kwargs
+    # the flag changes one argument; the preset's others stand
+    assert kwargs["velocity_scale"] == 2.0
+    assert (kwargs["architecture"], kwargs["transition_gradient"]) == ("frames", "stop")
+
+
 def test_version(capsys):
     from ccmbrl import __version__
 

@@ -77,7 +77,7 @@ def test_resume_refuses_other_settings_and_plain_model_files(tmp_path):
     with pytest.raises(ValueError, match="n: saved 24, now 20"):
         fit(_model(), _tiny(20), epochs=2, batch_size=8, seed=0, resume=ck)
     with pytest.raises(ValueError, match="resume with the same model"):
-        fit(E2C(SHAPE, 1, latent_dim=3), _tiny(), epochs=2, batch_size=8, seed=0, resume=ck)
+        fit(E2C(SHAPE, 1, architecture="auto"), _tiny(), epochs=2, batch_size=8, seed=0, resume=ck)
     plain = _model().save(tmp_path / "plain.pt")
     with pytest.raises(ValueError, match="no training state.*init_from"):
         fit(_model(), _tiny(), epochs=2, resume=plain)

@@ -16,7 +16,7 @@ SMALL = (2, 16, 16)
 
 def _setup(name, seed=0, **kw):
     torch.manual_seed(seed)
-    model = MODELS[name](SMALL, 1, latent_dim=2, **kw)
+    model = MODELS[name](SMALL, 1, latent_dim=2, architecture="auto", **kw)  # the conv stacks
     batch = {
         "obs": torch.randint(0, 256, (6, *SMALL), dtype=torch.uint8),
         "next_obs": torch.randint(0, 256, (6, *SMALL), dtype=torch.uint8),
@@ -123,7 +123,9 @@ def test_bad_input():
 
 
 def test_is_a_plain_plugin_on_any_model():
-    model = E2C(SMALL, 2, latent_dim=3, transition_form="rank1", jacobian="autograd")
+    model = E2C(
+        SMALL, 2, latent_dim=3, transition_form="rank1", jacobian="autograd", architecture="auto"
+    )
     batch = {
         "obs": torch.zeros(3, *SMALL, dtype=torch.uint8),
         "next_obs": torch.zeros(3, *SMALL, dtype=torch.uint8),

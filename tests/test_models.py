@@ -10,6 +10,8 @@ from ccmbrl.models.nets import ConvWorldModel
 
 # The E2C-family (conv encoder / decoder) models; MLP and FrameAE: tests/test_control_models.py
 CONV_MODELS = sorted(n for n, c in MODELS.items() if issubclass(c, ConvWorldModel))
+# their conv stacks, chosen by image size (E2C's default is the frame code, tested below)
+CONV = {"architecture": "auto"}
 
 SMALL = (2, 16, 16)  # generic architecture, fast
 
@@ -52,7 +54,7 @@ def test_registry_has_both_models():
 )
 def test_interface_shapes_and_presets(name, obs_shape, arch, n):
     torch.manual_seed(0)
-    model = MODELS[name](obs_shape, 1)
+    model = MODELS[name](obs_shape, 1, **CONV)
     assert isinstance(model, WorldModel)
     assert model.architecture == arch and model.latent_dim == n
     assert model.obs_shape == obs_shape and model.action_dim == 1
@@ -72,7 +74,7 @@ def test_interface_shapes_and_presets(name, obs_shape, arch, n):
 @pytest.mark.parametrize("name", CONV_MODELS)
 def test_loss_reports_every_term_and_z(name):
     torch.manual_seed(0)
-    model = MODELS[name](SMALL, 2)
+    model = MODELS[name](SMALL, 2, **CONV)
     loss, info = model.loss(_batch(SMALL, 2, b=5))
     assert loss.dim() == 0 and torch.isfinite(loss)
     z = info.pop("_z")
@@ -100,7 +102,7 @@ def test_e2c_loss_terms(architecture):
 @pytest.mark.parametrize("name", CONV_MODELS)
 def test_default_autograd_linearize_matches_finite_differences(name):
     torch.manual_seed(0)
-    model = MODELS[name](SMALL, 2, latent_dim=3).double()
+    model = MODELS[name](SMALL, 2, latent_dim=3, **CONV).double()
     z, a = torch.randn(3, dtype=torch.float64), torch.randn(2, dtype=torch.float64)
     A, B = WorldModel.linearize(model, z, a)
     A_fd, B_fd = _fd_jacobians(model, z, a)
@@ -111,7 +113,7 @@ def test_default_autograd_linearize_matches_finite_differences(name):
 @pytest.mark.parametrize("form", ["full", "rank1"])
 def test_e2c_jacobian_sources(form):
     torch.manual_seed(0)
-    model = E2C(SMALL, 1, latent_dim=3, transition_form=form, jacobian="model").double()
+    model = E2C(SMALL, 1, latent_dim=3, transition_form=form, jacobian="model", **CONV).double()
     with torch.no_grad():  # make A(z) clearly depend on z
         model.trans[-1].weight.mul_(20.0)
     z, a = torch.randn(5, 3, dtype=torch.float64), torch.randn(5, 1, dtype=torch.float64)
@@ -134,7 +136,7 @@ def test_e2c_jacobian_sources(form):
 def test_save_load_roundtrip(name, tmp_path):
     torch.manual_seed(0)
     kw = {"transition_form": "rank1", "jacobian": "autograd", "lam": 1.0} if name == "E2C" else {}
-    model = MODELS[name](SMALL, 2, latent_dim=3, **kw)
+    model = MODELS[name](SMALL, 2, latent_dim=3, **kw, **CONV)
     path = model.save(tmp_path / "sub" / "model")
     assert path.name == "model.pt" and path.is_file()
     assert [p.name for p in path.parent.iterdir()] == ["model.pt"]  # no temporary file left
@@ -161,20 +163,44 @@ class _PixelEnv(gym.Env):
 def test_for_spaces_and_for_env(name):
     cls = MODELS[name]
     box = gym.spaces.Box(-2.0, 2.0, (1,), np.float32)
-    m = cls.for_spaces(gym.spaces.Box(0, 255, (2, 48, 48), np.uint8), box)
+    m = cls.for_spaces(gym.spaces.Box(0, 255, (2, 48, 48), np.uint8), box, **CONV)
     assert (m.architecture, m.latent_dim, m.action_dim) == ("pendulum", 2, 1)
-    m = cls.for_env(_PixelEnv((2, 80, 80), gym.spaces.Discrete(2)))
+    m = cls.for_env(_PixelEnv((2, 80, 80), gym.spaces.Discrete(2)), **CONV)
     assert (m.architecture, m.latent_dim, m.action_dim) == ("cartpole", 4, 2)
-    m = cls.for_env(_PixelEnv((2, 48, 48), box), latent_dim=3)
+    m = cls.for_env(_PixelEnv((2, 48, 48), box), latent_dim=3, **CONV)
     assert m.latent_dim == 3
     with pytest.raises(ValueError, match="image Box"):
-        cls.for_spaces(gym.spaces.Box(-1, 1, (3,)), box)
+        cls.for_spaces(gym.spaces.Box(-1, 1, (3,)), box, **CONV)
 
 
 def test_for_env_id():
-    model = E2C.for_env("ccmbrl/PixelPendulum-v1")
+    model = E2C.for_env("ccmbrl/PixelPendulum-v1", **CONV)
     assert model.obs_shape == (2, 48, 48) and model.latent_dim == 2 and model.action_dim == 1
     assert model.lam == 0.45 and model.architecture == "pendulum"
+
+
+def test_e2c_defaults_are_the_frame_code_and_the_paper_is_one_option_away(tmp_path):
+    from ccmbrl.recipes import Stage
+
+    model = E2C.for_env("ccmbrl/PixelPendulum-v1")
+    assert (model.architecture, model.transition_gradient, model.posterior_std) == (
+        "frames", "stop", 0.05,
+    )  # fmt: skip
+    assert (model.latent_dim, model.frames.velocity_scale) == (3, 1.0)
+    assert model.recipe_stages() == [Stage("model", 15, 128, 1e-3)]
+    paper = E2C.for_env("ccmbrl/PixelPendulum-v1", architecture="auto")
+    assert (paper.architecture, paper.transition_gradient, paper.posterior_std) == (
+        "pendulum", "joint", None,
+    )  # fmt: skip
+    assert paper.recipe_stages() == [Stage("model", 10, 32, 2e-3)]
+    # a file names its resolved settings: it loads as the same model whatever the defaults
+    for m in (model, paper):
+        cfg = WorldModel.load(m.save(tmp_path / m.architecture)).config()
+        assert cfg == m.config() and cfg["transition_gradient"] == m.transition_gradient
+    with pytest.raises(ValueError, match="posterior_std=0.1 needs architecture='frames'"):
+        E2C(SMALL, 1, architecture="auto", posterior_std=0.1)
+    with pytest.raises(ValueError, match="posterior_std='fixed' must be"):
+        E2C(SMALL, 1, posterior_std="fixed")
 
 
 @pytest.mark.parametrize("name", CONV_MODELS)
@@ -194,9 +220,10 @@ def test_bad_input(name):
 def test_e2c_frames_architecture_is_frameae_code_under_e2c_objective(tmp_path):
     torch.manual_seed(0)
     env = gym.make("ccmbrl/PixelPendulum-v1")
-    model = E2C.for_env(env, architecture="frames")  # the pendulum's layout: a rotor
+    # the pendulum's layout: a rotor; here with a learned posterior spread
+    model = E2C.for_env(env, architecture="frames", posterior_std=None)
     assert (model.latent_dim, model.frames.circle, model.frames.velocity) == (3, True, "angle")
-    assert E2C.for_env(env).architecture == "pendulum"  # the paper's stack ignores the layout
+    assert E2C.for_env(env, **CONV).architecture == "pendulum"  # the conv stack: no layout
     batch = _batch(env.observation_space.shape, 1, b=6)
     q = model.encode(batch["obs"])
     # the posterior mean is the frame code; one learned standard deviation per dimension
@@ -217,7 +244,7 @@ def test_e2c_frames_architecture_is_frameae_code_under_e2c_objective(tmp_path):
     with pytest.raises(ValueError, match="latent_dim=2 must be 3 for architecture='frames'"):
         E2C.for_env(env, architecture="frames", latent_dim=2)
     with pytest.raises(TypeError, match="encode_frames needs architecture='frames'"):
-        E2C(SMALL, 1).encode_frames(batch["obs"][:, -1])
+        E2C(SMALL, 1, **CONV).encode_frames(batch["obs"][:, -1])
     fixed = E2C.for_env(env, architecture="frames", posterior_std=0.05)
     assert "log_std" not in dict(fixed.named_parameters())  # a constant, not trained
     torch.testing.assert_close(fixed.encode(batch["obs"]).scale, torch.full((6, 3), 0.05))
@@ -287,7 +314,8 @@ def test_recipe_stages_follow_train_defaults():
     from ccmbrl.models import FrameAE
     from ccmbrl.recipes import Stage
 
-    assert E2C(SMALL, 1).recipe_stages() == [Stage("model", 10, 32, 2e-3)]
+    assert E2C(SMALL, 1).recipe_stages() == [Stage("model", 15, 128, 1e-3)]
+    assert E2C(SMALL, 1, **CONV).recipe_stages() == [Stage("model", 10, 32, 2e-3)]
     model = FrameAE(SMALL, 1)
     assert model.recipe_stages() == [
         Stage("model", 15, 128, 1e-3, plugins=False),

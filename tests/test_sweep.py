@@ -96,12 +96,13 @@ def test_finetune_sweep_outputs(finetune_sweep):
     summary = (out / "summary.md").read_text()
     assert "| 0.5 | 1 | 1 |" in summary and "StateOracle" in summary
     assert "0 of 2 cells reused" in summary and "s training" in summary
-    for name in ["beta_sweep.png", "strip.png", "oracle.json", "config.json"]:
+    for name in ["beta_sweep.png", "paired.png", "strip.png", "oracle.json", "config.json"]:
         assert (out / name).stat().st_size > 0
+    assert "![paired Δ time in goal vs β = 0](paired.png)" in summary
     runs = sorted(p.name for p in (out / "runs").iterdir())
     assert runs == ["base_seed0", "beta0.5_seed0", "beta0_seed0"]
     assert all(any(p.glob("events.out.tfevents*")) for p in (out / "runs").iterdir())
-    assert set(result["paths"]) >= {"results", "summary", "figure", "strip"}
+    assert set(result["paths"]) >= {"results", "summary", "figure", "paired", "strip"}
 
 
 def test_sweep_resumes_without_recomputing(finetune_sweep, monkeypatch, capsys):
@@ -334,6 +335,34 @@ def test_frameae_preset_is_the_swingup_benchmark():
         make_config("ccmbrl/PixelCartPole-v1", preset="frameae")
     with pytest.raises(ValueError, match="objective"):
         make_config(ENV, objective="latent")
+
+
+def test_paper_preset_trains_every_beta_jointly_with_the_encoder(tmp_path):
+    import torch
+
+    from ccmbrl.models import WorldModel
+
+    p = make_config(preset="paper")
+    assert (p.model, p.model_kwargs["architecture"], p.objective) == ("E2C", "frames", "quadratic")
+    assert sweep.PRESET_PROTOCOLS["paper"] == "scratch"
+    assert (p.planner, p.eval_protocol, p.epochs_base + p.epochs_finetune) == (
+        "icem", "pendulum-swingup", 15,
+    )  # fmt: skip
+    cfg = make_config(
+        preset="paper", n_train=64, n_eval_data=32, epochs_base=1, epochs_finetune=1,
+        batch_size=32, n_starts=1, eval_steps=3, n_pred=2, k_max=3,
+        planner_kwargs={"horizon": 4, "num_samples": 8, "num_elites": 4, "iterations": 1},
+    )  # fmt: skip
+    result = run_sweep(ENV, [0.0, 0.5], seeds=1, out=tmp_path, protocol="scratch", config=cfg,
+                       workers=1, oracle=False, progress_bar=False)  # fmt: skip
+    assert result["cells"] == 2
+    enc = {}
+    for beta in (0.0, 0.5):
+        model = WorldModel.load(sweep.layout._model_path(tmp_path, 0, sweep.layout._tag(beta)))
+        assert model.architecture == "frames" and model.transition_gradient == "stop"
+        enc[beta] = torch.cat([q.flatten() for q in model.frames.encoder.parameters()])
+    # same seed, same data and initialisation: only the regulariser moved the encoder apart
+    assert not torch.allclose(enc[0.0], enc[0.5])
 
 
 def test_a_new_setting_at_its_old_value_keeps_older_caches_valid():

@@ -139,7 +139,7 @@ def test_checkpoint_and_init_from(tmp_path):
     fit(tuned, ds, epochs=1, init_from=ckpt, lr=1e-12, seed=0)
     torch.testing.assert_close(_params(tuned), _params(base), atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match="same config"):
-        fit(E2C(SMALL, 1, latent_dim=3), ds, epochs=1, init_from=ckpt)
+        fit(E2C(SMALL, 1, architecture="auto"), ds, epochs=1, init_from=ckpt)
     stopped = fit(E2C(SMALL, 1), ds, epochs=5, callback=lambda e, m, mod: False)
     assert len(stopped) == 1
 
@@ -295,7 +295,7 @@ def test_the_dynamics_stage_is_the_recipes_runner_not_a_model_method(monkeypatch
 @pytest.mark.parametrize(
     "name, settings",
     [
-        ("E2C", {"epochs": 10, "batch_size": 32, "lr": 2e-3}),
+        ("E2C", {"epochs": 15, "batch_size": 128, "lr": 1e-3}),  # its frame code's recipe
         ("AE", {"epochs": 20, "batch_size": 256, "lr": 3e-4}),  # the generic recipe
         ("MLP", {"epochs": 100, "batch_size": 256, "lr": 1e-3}),
     ],

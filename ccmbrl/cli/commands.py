@@ -306,9 +306,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     }
     if args.env_kwarg is not None:
         overrides["env_kwargs"] = parse_env_kwargs(args.env_kwarg, env_id)
-    if args.model_kwarg:
-        overrides["model_kwargs"] = parse_env_kwargs(args.model_kwarg, env_id)
     try:
+        if args.model_kwarg:  # on top of the preset's model arguments, not instead of them
+            preset_kwargs = make_config(env_id, preset=preset).model_kwargs
+            given = parse_env_kwargs(args.model_kwarg, env_id)
+            overrides["model_kwargs"] = {**preset_kwargs, **given}
         cfg = make_config(env_id, quick=args.quick, preset=preset, **overrides)
     except ValueError as err:
         raise CLIError(str(err)) from None

@@ -1,9 +1,11 @@
-"""Embed to Control (Watter et al. 2015): the paper's architectures, both transition forms."""
+"""Embed to Control (Watter et al. 2015): its objective on the frame code (the default, which
+controls) or on the paper's conv stacks, with both transition forms."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Any
 
 import torch
@@ -23,8 +25,9 @@ from ccmbrl.models.nets import (
 
 TRANSITION_FORMS = ("full", "rank1")
 #: ``"joint"``: every term trains the encoder (the paper's); ``"stop"``: the prior, prediction
-#: and transition terms see its outputs as constants, so it is trained by reconstruction alone.
-TRANSITION_GRADIENTS = ("joint", "stop")
+#: and transition terms see its outputs as constants, so it is trained by reconstruction alone;
+#: ``"auto"``: ``"stop"`` for the frame code, ``"joint"`` for the paper's conv stacks.
+TRANSITION_GRADIENTS = ("auto", "joint", "stop")
 #: E2C's architectures: the paper's conv stacks (``"auto"`` picks one by image size) and
 #: ``"frames"``, FrameAE's per-frame keypoint encoder and decoder under E2C's objective.
 E2C_ARCHITECTURES = (*ARCHITECTURES, "frames")
@@ -34,6 +37,13 @@ FRAME_LAYOUT_KEYS = ("position_dim", "circle", "velocity")
 #: The further frame-code settings ``architecture="frames"`` stores (``config``).
 FRAME_CODE_KEYS = (*FRAME_LAYOUT_KEYS, "velocity_scale")
 JACOBIANS = ("model", "autograd")
+#: E2C's default architecture: the frame code, the one measured to control (docs/why-control.md
+#: §9: the swing-up at 0.528 where the paper's conv stack reaches 0.000); the paper's own stacks
+#: are ``architecture="auto"`` (by image size), ``"pendulum"``, ``"cartpole"`` or ``"generic"``.
+DEFAULT_ARCHITECTURE = "frames"
+#: ``posterior_std="auto"``: the frame code's fixed posterior spread (a learned one is pulled to
+#: the prior's 1 and blurs the decoder's input, §9); the conv stacks learn theirs per input.
+FRAMES_POSTERIOR_STD = 0.05
 
 #: Per-architecture defaults (paper appendix and REFERENCE.md): latent size and the KL weight λ of
 #: the transition term. Training settings live in the recipes (``ccmbrl.recipes``) and the sweep
@@ -43,6 +53,15 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cartpole": {"latent_dim": 4, "lam": 1.0},
     "generic": {"latent_dim": 4, "lam": 0.45},
     "frames": {"lam": 0.45},  # the latent size follows from the frame code
+}
+
+#: The recipes of :func:`ccmbrl.recipes.train_model` per kind of architecture. The conv stacks:
+#: small batches and a large step, the only setting measured here that leaves E2C's mean-image
+#: plateau within a 2-core budget (docs/results.md; the paper's batch 256 / lr 3e-4 stalls for the
+#: whole budget). The frame code: FrameAE's autoencoder budget, with which it swings up (§9).
+TRAIN_DEFAULTS: dict[str, Mapping[str, Any]] = {
+    "conv": MappingProxyType({"epochs": 10, "batch_size": 32, "lr": 2e-3}),
+    "frames": MappingProxyType({"epochs": 15, "batch_size": 128, "lr": 1e-3}),
 }
 
 
@@ -56,9 +75,14 @@ class E2C(ConvWorldModel):
 
     :param obs_shape: ``(frames, H, W)``
     :param action_dim: model-side action size ``m``
-    :param latent_dim: latent size ``n`` (default: the architecture's preset)
-    :param architecture: ``"auto"`` (pendulum for 48×48, cart-pole for 80×80, else generic),
-        ``"pendulum"``, ``"cartpole"`` or ``"generic"``
+    :param latent_dim: latent size ``n`` (default: the architecture's preset; ``"frames"``: the
+        frame code's size)
+    :param architecture: ``"frames"`` (the default: FrameAE's per-frame keypoint code as the
+        posterior mean, the architecture that controls), or one of the paper's conv stacks:
+        ``"auto"`` (pendulum for 48×48, cart-pole for 80×80, else generic), ``"pendulum"``,
+        ``"cartpole"`` or ``"generic"``. The paper's exact model is ``architecture="auto"``
+        (its posterior spread and gradients then follow the paper: see ``posterior_std`` and
+        ``transition_gradient``)
     :param transition_form: ``"full"`` (an n×n ``A = I + head(z)``, as the paper's code) or
         ``"rank1"`` (``A = I + v rᵀ``, as Watter et al.)
     :param jacobian: what :meth:`linearize` returns: ``"model"`` (the explicit ``A(z), B(z)``
@@ -70,15 +94,19 @@ class E2C(ConvWorldModel):
     :param circle: ``"frames"`` only: the position code on the unit circle (a rotor)
     :param velocity: ``"frames"`` only: ``"difference"`` or ``"angle"`` (as :class:`FrameAE`)
     :param velocity_scale: ``"frames"`` only: scale of the velocity in the latent (as
-        :class:`FrameAE`); with the isotropic latent cost ``|z − z_g|²`` it sets how much the
-        planner weighs the velocity against the position
+        :class:`FrameAE`, whose default is 4); with the isotropic latent cost ``|z − z_g|²`` it
+        sets how much the planner weighs the velocity against the position (1: about as much as
+        the position, the setting that swings up)
     :param posterior_std: ``"frames"`` only: a fixed posterior standard deviation of every
-        latent dimension; ``None``: a learned one per dimension
+        latent dimension, or ``None`` for a learned one per dimension; ``"auto"``:
+        :data:`FRAMES_POSTERIOR_STD` for the frame code (the conv stacks always learn theirs)
     :param transition_gradient: ``"joint"`` (the paper's: every term of the bound trains the
         encoder) or ``"stop"`` (the prior KL, the prediction and the transition KL see the
         encoder's outputs as constants and train the transition, the decoder and the posterior
         spread only: the encoder is trained by reconstruction alone, as FrameAE's, which keeps
-        the state in the code)
+        the state in the code); ``"auto"``: ``"stop"`` for the frame code, ``"joint"`` for the
+        conv stacks. The controllability regulariser reaches the encoder either way, through
+        ``A(z), B(z)`` at the posterior means
 
     With ``architecture="frames"`` the posterior mean is FrameAE's code of the last two frames
     (each frame encoded on its own by spatial-softmax keypoints; the velocity is the code's
@@ -89,10 +117,9 @@ class E2C(ConvWorldModel):
     :class:`FrameAE` held as :attr:`frames` (its inner dynamics are unused).
     """
 
-    #: The recipe of :func:`ccmbrl.recipes.train_model`: small batches and a large step, the only
-    #: setting measured here that leaves E2C's mean-image plateau within a 2-core budget
-    #: (docs/results.md; the paper's batch 256 / lr 3e-4 stalls for the whole budget).
-    train_defaults = {"epochs": 10, "batch_size": 32, "lr": 2e-3}
+    #: The recipe of :func:`ccmbrl.recipes.train_model` of the default architecture; an instance
+    #: of a conv stack carries :data:`TRAIN_DEFAULTS` ``["conv"]`` instead.
+    train_defaults = TRAIN_DEFAULTS["frames"]
 
     def __init__(
         self,
@@ -100,7 +127,7 @@ class E2C(ConvWorldModel):
         action_dim: int,
         latent_dim: int | None = None,
         *,
-        architecture: str = "auto",
+        architecture: str = DEFAULT_ARCHITECTURE,
         transition_form: str = "full",
         jacobian: str = "model",
         lam: float | None = None,
@@ -108,14 +135,25 @@ class E2C(ConvWorldModel):
         position_dim: int | None = None,
         circle: bool = False,
         velocity: str = "difference",
-        posterior_std: float | None = None,
-        transition_gradient: str = "joint",
-        velocity_scale: float = 4.0,
+        posterior_std: float | str | None = "auto",
+        transition_gradient: str = "auto",
+        velocity_scale: float = 1.0,
     ) -> None:
         if transition_gradient not in TRANSITION_GRADIENTS:
             raise ValueError(
                 f"transition_gradient={transition_gradient!r} is unknown: choose one of "
                 f"{TRANSITION_GRADIENTS}"
+            )
+        frame_code = architecture == "frames"
+        if transition_gradient == "auto":
+            transition_gradient = "stop" if frame_code else "joint"
+        if isinstance(posterior_std, str) and posterior_std == "auto":
+            posterior_std = FRAMES_POSTERIOR_STD if frame_code else None
+        elif posterior_std is not None and not frame_code:
+            raise ValueError(
+                f"posterior_std={posterior_std!r} needs architecture='frames': the conv stack "
+                f"{architecture!r} learns its posterior spread per input (leave posterior_std "
+                "at 'auto')"
             )
         if posterior_std is not None and (
             isinstance(posterior_std, bool)
@@ -123,11 +161,11 @@ class E2C(ConvWorldModel):
             or not 0.0 < float(posterior_std) < float("inf")
         ):
             raise ValueError(
-                f"posterior_std={posterior_std!r} must be a finite number > 0 (e.g. 0.05), or "
-                "None for a learned one"
+                f"posterior_std={posterior_std!r} must be a finite number > 0 (e.g. 0.05), None "
+                "for a learned one, or 'auto'"
             )
         frames = None
-        if architecture == "frames":
+        if frame_code:
             # the inner dynamics of this FrameAE are never used: a minimal one
             frames = FrameAE(
                 tuple(obs_shape),
@@ -164,6 +202,8 @@ class E2C(ConvWorldModel):
         if not lam >= 0.0:
             raise ValueError(f"lam={lam} must be >= 0 (the paper uses 0.45 for the pendulum)")
         self.architecture, self.transition_form, self.jacobian = arch, transition_form, jacobian
+        if frames is None:  # the conv stacks' own recipe (the class's is the frame code's)
+            self.train_defaults = TRAIN_DEFAULTS["conv"]
         self.lam, self.hidden = lam, int(hidden)
         n, m = self.latent_dim, self.action_dim
         #: the frame parts of ``architecture="frames"`` (``None`` for the conv stacks)
@@ -302,17 +342,14 @@ class E2C(ConvWorldModel):
             "jacobian": self.jacobian,
             "lam": self.lam,
             "hidden": self.hidden,
+            # resolved values, so that a file means the same model whatever the defaults become
             **(
                 {k: getattr(self.frames, k) for k in FRAME_CODE_KEYS}
+                | {"posterior_std": self.posterior_std}
                 if self.frames is not None
                 else {}
             ),
-            **({"posterior_std": self.posterior_std} if self.posterior_std is not None else {}),
-            **(
-                {"transition_gradient": self.transition_gradient}
-                if self.transition_gradient != "joint"
-                else {}
-            ),
+            "transition_gradient": self.transition_gradient,
         }
 
     # -- the frames architecture ---------------------------------------------------------------
@@ -340,7 +377,7 @@ class E2C(ConvWorldModel):
         :param kwargs: the caller's arguments
         :return: the merged arguments
         """
-        if kwargs.get("architecture", "auto") != "frames" or "position_dim" in kwargs:
+        if kwargs.get("architecture", DEFAULT_ARCHITECTURE) != "frames" or "position_dim" in kwargs:
             defaults = {k: v for k, v in defaults.items() if k not in FRAME_LAYOUT_KEYS}
         return {**defaults, **kwargs}
 

@@ -108,6 +108,10 @@ def _record_protocol(env_id: str) -> str:
     return name
 
 
+#: The per-env presets replicate the paper: its own E2C, the conv stack chosen by image size
+#: (E2C's default is the frame code, which the ``paper`` preset below sweeps).
+PAPER_CONV_E2C = {"architecture": "auto"}
+
 #: Full-budget presets. Pendulum: the paper's dt = 0.1 (``env_kwargs``), planning horizon 10
 #: (1 s ahead), R = 0.01 (appendix), start hanging as the paper's code. Cart-pole: the PCC
 #: protocol (horizon 5, 50 steps; starts within ±π/16, see ``ccmbrl.evaluation``), R = 1
@@ -116,6 +120,7 @@ PRESETS: dict[str, SweepConfig] = {
     "ccmbrl/PixelPendulum-v1": SweepConfig(
         "ccmbrl/PixelPendulum-v1",
         env_kwargs={"dt": 0.1},
+        model_kwargs=dict(PAPER_CONV_E2C),
         # batch 32 / lr 2e-3 instead of the appendix's 256 / 3e-4: E2C sits on the mean image for
         # ~500 updates before it places the rod, and a 2-core budget cannot pay for 256-batches
         # (measured: bs 32 leaves that plateau at epoch 4 of 5,000 transitions; bs 256 had not)
@@ -125,6 +130,7 @@ PRESETS: dict[str, SweepConfig] = {
     ),
     "ccmbrl/PixelCartPole-v1": SweepConfig(
         "ccmbrl/PixelCartPole-v1",
+        model_kwargs=dict(PAPER_CONV_E2C),
         batch_size=64,
         lr=1e-4,
         eval_protocol=_record_protocol("ccmbrl/PixelCartPole-v1"),
@@ -143,6 +149,11 @@ PRESETS: dict[str, SweepConfig] = {
 #: autoencoder epochs at batch 128, lr 1e-3, then 60 epochs of latent dynamics), every β applied in
 #: a 60-epoch refit of the latent dynamics (``refit``); iCEM at the task's horizon of 20 steps
 #: (2 s) on the return objective, 10 starts × 50 steps, as ``benchmarks/bench_control.py``.
+#:
+#: ``paper``: the paper's regime — E2C's objective, the regulariser acting with the encoder from
+#: initialisation (``scratch``) — on the E2C that swings up (the frame code with
+#: ``transition_gradient="stop"``, ``posterior_std=0.05``, ``velocity_scale=1.0``), 3,000
+#: transitions, the same swing-up protocol and iCEM as ``frameae`` on the latent quadratic cost.
 NAMED_PRESETS: dict[str, SweepConfig] = {
     "frameae": SweepConfig(
         "ccmbrl/PixelPendulum-v1",
@@ -159,10 +170,36 @@ NAMED_PRESETS: dict[str, SweepConfig] = {
         eval_steps=50,
         objective="return",
     ),
+    # the paper's setting on its own model class, made to control (docs/why-control.md §9): E2C's
+    # objective with the frame code, every β trained from initialisation (``scratch``: 10 + 5 = 15
+    # epochs, FrameAE's autoencoder budget), so the term shapes the encoder through A(z), B(z);
+    # planned on the latent quadratic cost (E2C has no reward head), else as ``frameae``
+    "paper": SweepConfig(
+        "ccmbrl/PixelPendulum-v1",
+        env_kwargs={"dt": 0.1},
+        model="E2C",
+        model_kwargs={
+            "architecture": "frames",
+            "posterior_std": 0.05,
+            "transition_gradient": "stop",
+            "velocity_scale": 1.0,
+        },
+        n_train=3_000,
+        epochs_base=10,
+        epochs_finetune=5,
+        batch_size=128,
+        lr=1e-3,
+        planner="icem",
+        planner_kwargs={"horizon": 20},
+        eval_protocol=_record_protocol("ccmbrl/PixelPendulum-v1"),
+        n_starts=10,
+        eval_steps=50,
+        objective="quadratic",
+    ),
 }
 
 #: The sweep protocol each named preset is meant for.
-PRESET_PROTOCOLS: dict[str, str] = {"frameae": "refit"}
+PRESET_PROTOCOLS: dict[str, str] = {"frameae": "refit", "paper": "scratch"}
 
 
 #: Overrides of ``--quick`` (a 2-β, 1-seed sweep in a few minutes) and of ``ccmbrl demo``.
