@@ -321,6 +321,32 @@ def refit_sweep(tmp_path_factory):
     return out, result
 
 
+def test_rescore_scores_the_saved_models_again_with_another_planner(refit_sweep, monkeypatch):
+    out, _ = refit_sweep
+    rows = sweep.rescore(out, planner="random", planner_kwargs={"horizon": 3}, progress_bar=False)
+    assert [(r["beta"], r["seed"]) for r in rows] == [(0.0, 0), (0.5, 0)]
+    assert all(len(r["time_in_goal_per_start"]) == 1 for r in rows)  # the sweep's one start
+    cells = {r["beta"]: r["settings_hash"] for r in sweep.load_cells(out)}
+    assert all(r["cell_settings_hash"] == cells[r["beta"]] for r in rows)
+    (folder,) = (out / "rescored").iterdir()
+    assert sorted(p.name for p in folder.iterdir()) == ["beta0.5_seed0.json", "beta0_seed0.json"]
+
+    def no_scoring(*args, **kwargs):
+        raise AssertionError("a cached result was scored again")
+
+    monkeypatch.setattr(sweep, "control_scores", no_scoring)
+    again = sweep.rescore(out, planner="random", planner_kwargs={"horizon": 3}, progress_bar=False)
+    assert again == rows
+    with pytest.raises(AssertionError, match="scored again"):  # other settings: scored afresh
+        sweep.rescore(out, planner="random", planner_kwargs={"horizon": 2}, progress_bar=False)
+    with pytest.raises(ValueError, match=r"cannot change \['n_train'\]"):
+        sweep.rescore(out, n_train=10)
+    with pytest.raises(ValueError, match="no finished cells"):
+        sweep.rescore(out, betas=[0.7])
+    with pytest.raises(FileNotFoundError, match="not a sweep folder"):
+        sweep.rescore(out / "cells")
+
+
 def test_frameae_preset_is_the_swingup_benchmark():
     p = make_config(preset="frameae")
     assert (p.env_id, p.env_kwargs, p.model) == (ENV, {"dt": 0.1}, "FrameAE")

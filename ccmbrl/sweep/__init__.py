@@ -94,9 +94,14 @@ __all__ = [
     "parse_betas",
     "run_base",
     "run_cell",
+    "rescore",
     "run_sweep",
     "settings_hash",
 ]
+
+#: The settings :func:`rescore` may change: how a model is scored, never how it was trained.
+RESCORE_SETTINGS = ("planner", "planner_kwargs", "eval_protocol", "n_starts", "eval_steps",
+                    "state_Q", "state_R", "objective")  # fmt: skip
 
 
 def run_sweep(
@@ -258,3 +263,87 @@ def run_sweep(
         "cells": len(cells),
         "wall_s": wall,
     }
+
+
+def rescore(
+    out: str | os.PathLike,
+    *,
+    betas: Sequence[float] | None = None,
+    seeds: Sequence[int] | None = None,
+    progress_bar: bool = True,
+    **overrides: Any,
+) -> list[dict]:
+    """Score a finished sweep's saved models again under other evaluation settings (e.g. another
+    planner), without training: every (β, seed) model keeps its pairing with β = 0 of its seed.
+
+    Each result is cached in ``OUT/rescored/<hash>/`` with the evaluation settings and the
+    settings hash of the cell whose model it scored; a rerun reuses it, a model retrained since
+    (another cell hash) is scored afresh.
+
+    :param out: the sweep folder (its ``config.json``, ``cells/`` and ``models/``)
+    :param betas: only these β (default: every finished cell's)
+    :param seeds: only these seeds (default: every finished cell's)
+    :param progress_bar: a bar over the models
+    :param overrides: :data:`RESCORE_SETTINGS` (e.g. ``planner="ilqr",
+        planner_kwargs={"horizon": 20}``)
+    :return: rows ``{"beta", "seed", "mpc_cost", "return", "time_in_goal", "*_per_start",
+        "eval_s", "cell_settings_hash"}``, sorted by β then seed, ready for
+        :func:`ccmbrl.report.paired_summary`
+    """
+    from tqdm.auto import tqdm
+
+    from ccmbrl.models import WorldModel
+    from ccmbrl.sweep.cells import _make_env
+    from ccmbrl.sweep.layout import _oracle_settings, _tag
+
+    out = Path(out)
+    bad = sorted(set(overrides) - set(RESCORE_SETTINGS))
+    if bad:
+        raise ValueError(
+            f"rescore cannot change {bad}: they decide how the models were trained; it changes "
+            f"only {list(RESCORE_SETTINGS)} (rerun the sweep for the others)"
+        )
+    stored = _read_json(out / "config.json")
+    if stored is None:
+        raise FileNotFoundError(f"{out / 'config.json'} is missing: {out} is not a sweep folder")
+    fields = {f.name for f in dataclasses.fields(SweepConfig)}
+    cfg = SweepConfig(**{k: v for k, v in stored.items() if k in fields})
+    cfg = dataclasses.replace(cfg, **overrides)
+    cells = [
+        r
+        for r in load_cells(out)
+        if (betas is None or r["beta"] in set(map(float, betas)))
+        and (seeds is None or r["seed"] in set(map(int, seeds)))
+    ]
+    if not cells:
+        raise ValueError(f"no finished cells in {out} for betas={betas}, seeds={seeds}")
+    folder = out / "rescored" / settings_hash(_oracle_settings(cfg, 0))
+    rows, env = [], None
+    try:
+        for cell in tqdm(cells, desc=f"rescore {out.name}", disable=not progress_bar):
+            beta, seed = float(cell["beta"]), int(cell["seed"])
+            settings = {**_oracle_settings(cfg, seed), "cell": cell.get("settings_hash")}
+            path = folder / f"{_tag(beta)}_seed{seed}.json"
+            cached = _read_json(path) if path.exists() else None
+            if cached is not None and cached.get("settings") == settings:
+                rows.append({k: v for k, v in cached.items() if k != "settings"})
+                continue
+            env = env or _make_env(cfg)
+            model = WorldModel.load(_model_path(out, seed, _tag(beta))).eval()
+            t0 = time.perf_counter()
+            res = control_scores(cfg, env, model, seed=seed)
+            row = {
+                "beta": beta,
+                "seed": seed,
+                **{k: res[k] for k in ("mpc_cost", "return", "time_in_goal")},
+                **{k: [float(x) for x in v] for k, v in res.items() if k.endswith("_per_start")},
+                "eval_s": round(time.perf_counter() - t0, 2),
+                "cell_settings_hash": cell.get("settings_hash"),
+            }
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_json(path, {**row, "settings": settings})
+            rows.append(row)
+    finally:
+        if env is not None:
+            env.close()
+    return sorted(rows, key=lambda r: (r["beta"], r["seed"]))
