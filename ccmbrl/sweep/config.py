@@ -154,29 +154,30 @@ PRESETS: dict[str, SweepConfig] = {
 #: initialisation (``scratch``) — on the E2C that swings up (the frame code with
 #: ``transition_gradient="stop"``, ``posterior_std=0.05``, ``velocity_scale=1.0``), 3,000
 #: transitions, the same swing-up protocol and iCEM as ``frameae`` on the latent quadratic cost.
+#: The swing-up benchmark both named presets score on (and train at FrameAE's batch and step).
+_SWINGUP = SweepConfig(
+    "ccmbrl/PixelPendulum-v1",
+    env_kwargs={"dt": 0.1},
+    batch_size=128,
+    lr=1e-3,
+    planner="icem",
+    planner_kwargs={"horizon": 20},
+    eval_protocol=_record_protocol("ccmbrl/PixelPendulum-v1"),
+    n_starts=10,
+    eval_steps=50,
+)
+
 NAMED_PRESETS: dict[str, SweepConfig] = {
-    "frameae": SweepConfig(
-        "ccmbrl/PixelPendulum-v1",
-        env_kwargs={"dt": 0.1},
-        model="FrameAE",
-        epochs_base=15,
-        epochs_finetune=60,
-        batch_size=128,
-        lr=1e-3,
-        planner="icem",
-        planner_kwargs={"horizon": 20},
-        eval_protocol=_record_protocol("ccmbrl/PixelPendulum-v1"),
-        n_starts=10,
-        eval_steps=50,
-        objective="return",
+    "frameae": dataclasses.replace(
+        _SWINGUP, model="FrameAE", epochs_base=15, epochs_finetune=60, objective="return"
     ),
     # the paper's setting on its own model class, made to control (docs/why-control.md §9): E2C's
     # objective with the frame code, every β trained from initialisation (``scratch``: 10 + 5 = 15
     # epochs, FrameAE's autoencoder budget), so the term shapes the encoder through A(z), B(z);
-    # planned on the latent quadratic cost (E2C has no reward head), else as ``frameae``
-    "paper": SweepConfig(
-        "ccmbrl/PixelPendulum-v1",
-        env_kwargs={"dt": 0.1},
+    # planned on the latent quadratic cost (E2C has no reward head). The model arguments are
+    # E2C's defaults, written out so that a cached cell keeps its meaning if the defaults move.
+    "paper": dataclasses.replace(
+        _SWINGUP,
         model="E2C",
         model_kwargs={
             "architecture": "frames",
@@ -187,13 +188,6 @@ NAMED_PRESETS: dict[str, SweepConfig] = {
         n_train=3_000,
         epochs_base=10,
         epochs_finetune=5,
-        batch_size=128,
-        lr=1e-3,
-        planner="icem",
-        planner_kwargs={"horizon": 20},
-        eval_protocol=_record_protocol("ccmbrl/PixelPendulum-v1"),
-        n_starts=10,
-        eval_steps=50,
         objective="quadratic",
     ),
 }
