@@ -288,7 +288,7 @@ class ControllabilitySpec(_Section):
         from ccmbrl.losses import check_beta
 
         try:
-            self.beta = check_beta(self.beta)
+            self.beta = check_beta(self.beta, allow_auto=True)
         except (TypeError, ValueError) as err:
             raise ValueError(f"controllability.beta={self.beta!r}: {err}") from None
         _choice(self.criterion, "controllability.criterion", CRITERIA)

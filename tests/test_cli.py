@@ -189,7 +189,7 @@ def test_sweep_paper_preset_is_scratch_and_model_kwargs_add_to_it(capsys, tmp_pa
     monkeypatch.setattr(sweep, "run_sweep", fake_run_sweep)
     code, _, err = run(
         capsys, "sweep", "--preset", "paper", "--betas", "0,0.5", "--out", str(tmp_path / "s"),
-        "--model-kwarg", "velocity_scale=2.0", "-q",
+        "--model-kwarg", "velocity_scale=2.0", "--loss-kwarg", "target=-20", "-q",
     )  # fmt: skip
     assert code == 0, err
     assert seen["protocol"] == "scratch" and seen["env_id"] == "ccmbrl/PixelPendulum-v1"
@@ -197,6 +197,7 @@ def test_sweep_paper_preset_is_scratch_and_model_kwargs_add_to_it(capsys, tmp_pa
     # the flag changes one argument; the preset's others stand
     assert kwargs["velocity_scale"] == 2.0
     assert (kwargs["architecture"], kwargs["transition_gradient"]) == ("frames", "stop")
+    assert seen["config"].loss_kwargs == {"target": -20}
 
 
 def test_version(capsys):

@@ -391,6 +391,19 @@ def test_paper_preset_trains_every_beta_jointly_with_the_encoder(tmp_path):
     assert not torch.allclose(enc[0.0], enc[0.5])
 
 
+def test_a_target_makes_every_positive_beta_the_start_of_the_automatic_beta():
+    from ccmbrl.experiment import _plugins
+    from ccmbrl.sweep.cells import experiment_spec
+
+    cfg = make_config(preset="paper", loss_kwargs={"target": -20.0, "beta_lr": 0.05})
+    (auto,) = _plugins(experiment_spec(cfg, 0, 0.5))
+    assert auto.auto and (auto.beta, auto.target, auto.beta_lr) == (0.5, -20.0, 0.05)
+    (reference,) = _plugins(experiment_spec(cfg, 0, 0.0))
+    assert not reference.auto and reference.beta == 0.0  # the fixed β = 0 it is paired with
+    (fixed,) = _plugins(experiment_spec(make_config(preset="paper"), 0, 0.5))
+    assert not fixed.auto and fixed.beta == 0.5
+
+
 def test_a_new_setting_at_its_old_value_keeps_older_caches_valid():
     s = sweep.cell_settings(tiny_config(), "finetune", 0.5, 0)
     assert "objective" not in s  # results of sweeps before the setting existed still match

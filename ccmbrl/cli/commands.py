@@ -311,6 +311,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             preset_kwargs = make_config(env_id, preset=preset).model_kwargs
             given = parse_env_kwargs(args.model_kwarg, env_id)
             overrides["model_kwargs"] = {**preset_kwargs, **given}
+        if args.loss_kwarg:
+            preset_loss = make_config(env_id, preset=preset).loss_kwargs
+            overrides["loss_kwargs"] = {**preset_loss, **parse_env_kwargs(args.loss_kwarg, env_id)}
         cfg = make_config(env_id, quick=args.quick, preset=preset, **overrides)
     except ValueError as err:
         raise CLIError(str(err)) from None

@@ -320,6 +320,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="world-model argument, repeatable (e.g. architecture=generic)",
     )
+    sp.add_argument(
+        "--loss-kwarg",
+        action="append",
+        metavar="KEY=VALUE",
+        help="ControllabilityLoss argument, repeatable (e.g. criterion=log_min_eig; target=-20 "
+        "makes every β > 0 the start of the automatic β, dual ascent to that ln det W)",
+    )
 
     sp = add("compare", cmd_compare, "MPC agent vs Stable-Baselines3 agents on one env")
     env_args(sp, required=False)

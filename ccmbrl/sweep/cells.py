@@ -82,6 +82,11 @@ def experiment_spec(
         horizon = get_protocol(cfg.eval_protocol).horizon
     loss_kwargs = dict(cfg.loss_kwargs)
     criterion = loss_kwargs.pop("criterion", "log_det")
+    # a constraint level makes every β > 0 the start of the automatic β (dual ascent to the
+    # target); β = 0 stays the fixed reference each cell is paired with
+    auto = "target" in loss_kwargs and beta > 0
+    if auto:
+        loss_kwargs["beta_init"] = float(beta)
     return xp.ExperimentSpec(
         env=xp.EnvSpec(cfg.env_id, cfg.env_kwargs),
         data=xp.DataSpec(
@@ -96,7 +101,7 @@ def experiment_spec(
             dynamics_epochs=cfg.epochs_finetune,
         ),  # fmt: skip
         # β = 0 also gets the plugin (weight 0): its controllability is logged like every other run
-        controllability=xp.ControllabilitySpec(beta, criterion, loss_kwargs),
+        controllability=xp.ControllabilitySpec("auto" if auto else beta, criterion, loss_kwargs),
         planner=xp.PlannerSpec(cfg.planner, horizon, planner_kwargs, planner_seed),
         protocol=xp.ProtocolSpec(
             cfg.eval_protocol,

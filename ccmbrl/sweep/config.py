@@ -57,7 +57,9 @@ class SweepConfig:
         refit)
     :param batch_size: minibatch size
     :param lr: Adam learning rate
-    :param loss_kwargs: further ``ControllabilityLoss`` arguments
+    :param loss_kwargs: further ``ControllabilityLoss`` arguments; with ``target`` every β > 0
+        is the starting β (``beta_init``) of the automatic β, dual ascent to that level of the
+        criterion (``beta="auto"``), and β = 0 the fixed reference
     :param planner: planner name for :func:`ccmbrl.planning.make_planner`
     :param planner_kwargs: planner arguments (horizon comes from the protocol)
     :param eval_protocol: key of :data:`ccmbrl.evaluation.PROTOCOLS`
