@@ -37,9 +37,9 @@ FRAME_LAYOUT_KEYS = ("position_dim", "circle", "velocity")
 #: The further frame-code settings ``architecture="frames"`` stores (``config``).
 FRAME_CODE_KEYS = (*FRAME_LAYOUT_KEYS, "velocity_scale")
 JACOBIANS = ("model", "autograd")
-#: E2C's default architecture: the frame code, the one measured to control (docs/why-control.md
-#: §9: the swing-up at 0.528 where the paper's conv stack reaches 0.000); the paper's own stacks
-#: are ``architecture="auto"`` (by image size), ``"pendulum"``, ``"cartpole"`` or ``"generic"``.
+#: E2C's default architecture: the frame code, the one measured to swing up where the paper's
+#: conv stack does not (docs/why-control.md §9); the paper's own stacks are
+#: ``architecture="auto"`` (by image size), ``"pendulum"``, ``"cartpole"`` or ``"generic"``.
 DEFAULT_ARCHITECTURE = "frames"
 #: ``posterior_std="auto"``: the frame code's fixed posterior spread (a learned one is pulled to
 #: the prior's 1 and blurs the decoder's input, §9); the conv stacks learn theirs per input.
