@@ -307,13 +307,14 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.env_kwarg is not None:
         overrides["env_kwargs"] = parse_env_kwargs(args.env_kwarg, env_id)
     try:
-        if args.model_kwarg:  # on top of the preset's model arguments, not instead of them
-            preset_kwargs = make_config(env_id, preset=preset).model_kwargs
+        base = make_config(env_id, preset=preset)
+        # on top of the preset's model and loss arguments, not instead of them
+        if args.model_kwarg:
             given = parse_env_kwargs(args.model_kwarg, env_id)
-            overrides["model_kwargs"] = {**preset_kwargs, **given}
+            overrides["model_kwargs"] = {**base.model_kwargs, **given}
         if args.loss_kwarg:
-            preset_loss = make_config(env_id, preset=preset).loss_kwargs
-            overrides["loss_kwargs"] = {**preset_loss, **parse_env_kwargs(args.loss_kwarg, env_id)}
+            given = parse_env_kwargs(args.loss_kwarg, env_id)
+            overrides["loss_kwargs"] = {**base.loss_kwargs, **given}
         cfg = make_config(env_id, quick=args.quick, preset=preset, **overrides)
     except ValueError as err:
         raise CLIError(str(err)) from None

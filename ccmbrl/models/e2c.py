@@ -147,7 +147,7 @@ class E2C(ConvWorldModel):
         frame_code = architecture == "frames"
         if transition_gradient == "auto":
             transition_gradient = "stop" if frame_code else "joint"
-        if isinstance(posterior_std, str) and posterior_std == "auto":
+        if posterior_std == "auto":
             posterior_std = FRAMES_POSTERIOR_STD if frame_code else None
         elif posterior_std is not None and not frame_code:
             raise ValueError(

@@ -63,6 +63,7 @@ from ccmbrl.sweep.config import (
     parse_betas,
 )
 from ccmbrl.sweep.layout import (
+    EVAL_SETTINGS,
     CacheMismatchError,
     _base_meta,
     _cached,
@@ -100,8 +101,7 @@ __all__ = [
 ]
 
 #: The settings :func:`rescore` may change: how a model is scored, never how it was trained.
-RESCORE_SETTINGS = ("planner", "planner_kwargs", "eval_protocol", "n_starts", "eval_steps",
-                    "state_Q", "state_R", "objective")  # fmt: skip
+RESCORE_SETTINGS = EVAL_SETTINGS
 
 
 def run_sweep(
@@ -309,11 +309,12 @@ def rescore(
     fields = {f.name for f in dataclasses.fields(SweepConfig)}
     cfg = SweepConfig(**{k: v for k, v in stored.items() if k in fields})
     cfg = dataclasses.replace(cfg, **overrides)
+    want_b = None if betas is None else {float(b) for b in betas}
+    want_s = None if seeds is None else {int(s) for s in seeds}
     cells = [
         r
         for r in load_cells(out)
-        if (betas is None or r["beta"] in set(map(float, betas)))
-        and (seeds is None or r["seed"] in set(map(int, seeds)))
+        if (want_b is None or r["beta"] in want_b) and (want_s is None or r["seed"] in want_s)
     ]
     if not cells:
         raise ValueError(f"no finished cells in {out} for betas={betas}, seeds={seeds}")

@@ -115,9 +115,14 @@ def _base_settings(cfg: SweepConfig, seed: int) -> dict[str, Any]:
     )
 
 
+#: The settings that decide how a model is scored (not how it was trained): what the oracle
+#: reference and :func:`ccmbrl.sweep.rescore` are cached by, and all that ``rescore`` may change.
+EVAL_SETTINGS = ("planner", "planner_kwargs", "eval_protocol", "n_starts", "eval_steps",
+                 "state_Q", "state_R", "objective")  # fmt: skip
+
+
 def _oracle_settings(cfg: SweepConfig, seed: int) -> dict[str, Any]:
-    keys = ("env_id", "env_kwargs", "planner", "planner_kwargs", "eval_protocol", "n_starts",
-            "eval_steps", "state_Q", "state_R", "objective")  # fmt: skip
+    keys = ("env_id", "env_kwargs", *EVAL_SETTINGS)
     config = _config_dict(cfg)
     return _jsonable(
         {"ccmbrl": _version(), **{k: config[k] for k in keys if k in config}, "seed": int(seed)}
