@@ -200,6 +200,31 @@ def test_sweep_paper_preset_is_scratch_and_model_kwargs_add_to_it(capsys, tmp_pa
     assert seen["config"].loss_kwargs == {"target": -20}
 
 
+@pytest.mark.parametrize("quick", [False, True])
+def test_sweep_grid_defaults_and_quick_grid(capsys, tmp_path, monkeypatch, quick):
+    import ccmbrl.sweep as sweep
+
+    seen = {}
+
+    def fake_run_sweep(env_id, betas, **kwargs):
+        seen.update(kwargs, betas=list(betas))
+        return {"summary": [], "paths": {}, "reused": 0, "cells": 2, "wall_s": 1.0}
+
+    monkeypatch.setattr(sweep, "run_sweep", fake_run_sweep)
+    flags = ["--quick"] if quick else []
+    code, _, err = run(capsys, "sweep", "--preset", "paper", "--out", str(tmp_path / "s"), "-q",
+                       *flags)  # fmt: skip
+    assert code == 0, err
+    grid = sweep.QUICK_GRID if quick else sweep.DEFAULT_GRID
+    assert seen["betas"] == list(grid["betas"]) and seen["seeds"] == grid["seeds"]
+    assert (seen["config"].epochs_base == sweep.QUICK["epochs_base"]) is quick
+    # given flags win over either grid
+    code, _, err = run(capsys, "sweep", "--preset", "paper", "--out", str(tmp_path / "t"), "-q",
+                       "--betas", "0,0.05", "--seeds", "4", *flags)  # fmt: skip
+    assert code == 0, err
+    assert seen["betas"] == [0.0, 0.05] and seen["seeds"] == 4
+
+
 def test_version(capsys):
     from ccmbrl import __version__
 

@@ -49,6 +49,23 @@ def test_protocol_start_states_seeded_and_in_range(name):
         assert np.all(np.abs(a[:, idx]) < math.radians(12))
 
 
+def test_upright_starts_are_nudged_but_within_the_motors_reach():
+    import gymnasium as gym
+
+    p = ev.PROTOCOLS["pendulum-upright"]
+    starts = p.start_states(seed=0, n=200)
+    pend = gym.make("Pendulum-v1").unwrapped
+    g, m, length, u = pend.g, pend.m, pend.l, pend.max_torque
+    # Pendulum-v1: θ̈ = 3g/(2l)·sin θ + 3/(m l²)·u; the motor must beat gravity at the start
+    assert np.all(3 * g / (2 * length) * np.sin(np.abs(starts[:, 0])) < 3 / (m * length**2) * u)
+    assert (
+        np.all(np.abs(starts[:, 0]) >= 0.1)
+        and np.any(starts[:, 0] < 0)
+        and np.any(starts[:, 0] > 0)
+    )
+    assert np.all(p.in_goal(starts)) and len(np.unique(starts, axis=0)) == len(starts)
+
+
 def test_protocol_presets_match_reference():
     hang = ev.PROTOCOLS["pendulum-hanging"]
     assert hang.start_low[0] == pytest.approx(math.pi - 0.5)

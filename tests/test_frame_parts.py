@@ -309,3 +309,71 @@ def test_for_env_builds_the_pendulum_on_the_circle():
     assert isinstance(model.velocity_code, AngleVelocity) and model.latent_dim == 3
     z = model.encode(np.zeros((1, *env.observation_space.shape), np.uint8)).mean
     torch.testing.assert_close(z[0, :2].norm(), torch.tensor(1.0))
+
+
+# -- the velocity window --------------------------------------------------------------------------
+SHAPE5 = (5, *SHAPE[1:])
+
+
+def _obs5(n=6, seed=0):
+    return torch.randint(
+        0, 256, (n, *SHAPE5), dtype=torch.uint8, generator=torch.Generator().manual_seed(seed)
+    )
+
+
+@pytest.mark.parametrize("window", [3, 4, 5])
+@pytest.mark.parametrize("layout", [{}, {"position_dim": 2, "circle": True, "velocity": "angle"}])
+def test_the_velocity_window_is_the_least_squares_slope_of_its_codes(window, layout):
+    torch.manual_seed(0)
+    model = FrameAE(SHAPE5, 1, hidden=8, velocity_frames=window, **layout)
+    rng = np.random.default_rng(window)
+    t = np.arange(window, dtype=np.float64)
+    if layout:  # angles on the circle: the slope of the unwrapped angle
+        angles = rng.normal(0.0, 0.3, window).cumsum()
+        e = torch.tensor(np.stack([np.cos(angles), np.sin(angles)], -1), dtype=torch.float32)
+        want = np.polyfit(t, angles, 1)[0]
+        got = model.window_latent(e)[-1] / model.velocity_scale
+    else:
+        codes = rng.normal(size=(window, 4))
+        e = torch.tensor(codes, dtype=torch.float32)
+        want = np.polyfit(t, codes, 1)[0]
+        got = model.window_latent(e)[4:] / model.velocity_scale
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(model.window_latent(e)[: model.position_dim], e[-1])
+
+
+def test_a_window_of_two_frames_is_the_frame_difference_of_the_last_two():
+    torch.manual_seed(0)
+    five = FrameAE(SHAPE5, 1, hidden=8)
+    two = FrameAE((2, *SHAPE[1:]), 1, hidden=8)
+    two.load_state_dict(five.state_dict())
+    obs = _obs5()
+    assert five.velocity_frames == 2 and "velocity_frames" not in five.config()
+    torch.testing.assert_close(five.encode(obs).mean, two.encode(obs[:, -2:]).mean)
+
+
+def test_a_velocity_window_trains_saves_and_loads(tmp_path):
+    torch.manual_seed(0)
+    model = FrameAE(SHAPE5, 1, hidden=8, dynamics_kwargs={"hidden": 8}, velocity_frames=4)
+    obs = _obs5(8)
+    batch = {"obs": obs, "next_obs": torch.roll(obs, 1, 0), "action": torch.zeros(8, 1)}
+    loss, info = model.loss(batch)
+    loss.backward()
+    assert info["_z"].shape == (8, model.latent_dim) and torch.isfinite(loss)
+    # the window's oldest frame (obs[:, 1]) is in the loss, the frame before it is not
+    for frame, moves in ((0, False), (1, True)):
+        other = obs.clone()
+        other[:, frame] = 255 - other[:, frame]
+        changed = model.loss({**batch, "obs": other})[0].item() != loss.item()
+        assert changed is moves
+    codes = model.latent_transitions({**batch, "reward": torch.zeros(8)})
+    torch.testing.assert_close(codes["obs"], model.encode(obs).mean.detach())
+    loaded = WorldModel.load(model.save(tmp_path / "m"))
+    assert loaded.config()["velocity_frames"] == 4
+    torch.testing.assert_close(loaded.encode(obs).mean, model.encode(obs).mean)
+
+
+@pytest.mark.parametrize("window", [1, 6, True, 2.5])
+def test_a_velocity_window_beyond_the_frames_is_refused(window):
+    with pytest.raises(ValueError, match=r"velocity_frames=.* from 2 to the observation's 5"):
+        FrameAE(SHAPE5, 1, velocity_frames=window)

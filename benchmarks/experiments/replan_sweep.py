@@ -9,6 +9,9 @@ the paired analysis against β = 0 of the same seed (:func:`ccmbrl.report.paired
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/experiments/replan_sweep.py sweeps/paper_n3000 \\
         --planner ilqr --planner-kwargs '{"horizon": 20}' --betas 0,0.05 --seeds 0-9
 
+``--protocol pendulum-upright`` scores them on balancing from nudged starts instead, where the
+local model near the goal decides.
+
 Several processes may share the work (``--seeds 0-4`` and ``--seeds 5-9``); a last call over all
 seeds then only reads the cache.
 """
@@ -37,6 +40,7 @@ p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 p.add_argument("sweep", help="a finished sweep folder")
 p.add_argument("--planner", default="ilqr")
 p.add_argument("--planner-kwargs", type=json.loads, default={}, help="JSON object")
+p.add_argument("--protocol", help="another evaluation protocol (e.g. pendulum-upright)")
 p.add_argument("--betas", default=None, help="comma-separated (default: every finished β)")
 p.add_argument("--seeds", default=None, help="e.g. 0-9 or 0,2,4 (default: every finished seed)")
 p.add_argument("--figure", help="PNG of the paired time-in-goal differences")
@@ -49,6 +53,7 @@ rows = rescore(
     seeds=None if args.seeds is None else seed_range(args.seeds),
     planner=args.planner,
     planner_kwargs=args.planner_kwargs,
+    **({} if args.protocol is None else {"eval_protocol": args.protocol}),
 )
 print(f"{len(rows)} models scored with {args.planner} {args.planner_kwargs}")
 for r in rows:

@@ -282,7 +282,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """``ccmbrl sweep``: the β sweep, resumable, with its report."""
-    from ccmbrl.sweep import PRESET_PROTOCOLS, make_config
+    from ccmbrl.sweep import DEFAULT_GRID, PRESET_PROTOCOLS, QUICK_GRID, make_config
 
     preset = getattr(args, "preset", None)
     if args.env is None:
@@ -290,7 +290,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     env_id = check_env_id(args.env)
     if args.protocol is None:
         args.protocol = PRESET_PROTOCOLS.get(preset, "finetune")
-    betas = _betas(args.betas)
+    grid = QUICK_GRID if args.quick else DEFAULT_GRID
+    betas = grid["betas"] if args.betas is None else _betas(args.betas)
+    args.seeds = grid["seeds"] if args.seeds is None else args.seeds
     if args.seeds < 1:
         raise CLIError(f"--seeds {args.seeds} must be at least 1")
     check_positive(args, "n_train", "starts", "steps", "batch_size")

@@ -283,9 +283,13 @@ def build_parser() -> argparse.ArgumentParser:
         "pixel pendulum, the regulariser in its latent-dynamics refit, planned on the return)",
     )
     sp.add_argument(
-        "--betas", default="0,0.0005,0.005,0.05,0.5,0.7,0.9,1,5", help="comma-separated β list"
+        "--betas",
+        default=None,
+        help="comma-separated β list (default: the paper's nine, 0 … 5; with --quick: 0,0.5)",
     )
-    sp.add_argument("--seeds", type=int, default=3, help="number of seeds")
+    sp.add_argument(
+        "--seeds", type=int, default=None, help="number of seeds (default: 3; with --quick: 2)"
+    )
     sp.add_argument(
         "--protocol",
         default=None,

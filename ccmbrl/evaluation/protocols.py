@@ -4,6 +4,10 @@ Protocols (:data:`PROTOCOLS`) fix start states, episode length, goal region and 
 
 - ``pendulum-hanging`` — the paper's code: θ ∈ [π − 0.5, π + 0.5] (hanging), at rest, 120 steps.
 - ``pendulum-swingup`` / ``pendulum-balance`` / ``cartpole`` — the PCC time-in-goal protocols.
+- ``pendulum-upright`` — balancing from nudged starts, 0.1 ≤ |θ| ≤ 0.35 and |θ̇| ≤ 0.5 (inside
+  the goal, and inside the torque limit's reach: at rest, gravity beats the 2 N·m motor beyond
+  |θ| ≈ 0.41), 50 steps: where the local model near the goal decides, unlike the identical
+  starts of ``pendulum-balance``.
   Cart-pole starts within ±π/16 rather than PCC's ±π/8: Gymnasium's CartPole-v1 terminates at
   12°, so a ±π/8 start would end at the first step (and the goal |θ| ≤ π/10 contains every
   non-terminal state: time-in-goal is the fraction of the 50 steps the pole stays up).
@@ -138,6 +142,8 @@ PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (
              10, q=50.0, r=1.0, mirror=True),
     Protocol("pendulum-balance", "Pendulum-v1", (0.0, 0.0), (0.0, 0.0), 100, PI / 6, 10,
              q=50.0, r=1.0),
+    Protocol("pendulum-upright", "Pendulum-v1", (0.1, -0.5), (0.35, 0.5), 50, PI / 6, 10,
+             q=50.0, r=1.0, mirror=True),
     Protocol("cartpole", "CartPole-v1", (0.0, 0.0, -_CP, 0.0), (0.0, 0.0, _CP, 0.0), 50, PI / 10,
              10, horizon=5, q=100.0, r=1.0),
 )}

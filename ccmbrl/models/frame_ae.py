@@ -90,6 +90,11 @@ class FrameAE(WorldModel):
     :param recon_focus: ``γ`` of an error-weighted reconstruction loss: each pixel's
         cross-entropy is weighted by ``|p − x|^γ`` (detached, mean weight 1 per frame), so the
         gradient goes to the pixels the code does not yet explain; 0 (default): the plain loss
+    :param velocity_frames: how many of the observation's last frames read the velocity: the
+        least-squares slope of their codes over time (``None`` or 2: the difference of the last
+        two; at most the env's ``frames``). A longer window averages out the code's noise where
+        a part moves a fraction of a pixel per frame, at the price of a velocity that lags by
+        ``(velocity_frames − 2) / 2`` frames; every frame of the window is reconstructed
     """
 
     #: The recipe of :func:`ccmbrl.recipes.train_model`: 15 epochs of the autoencoder, then 60
@@ -132,6 +137,7 @@ class FrameAE(WorldModel):
         keypoint_temperature: float = 10.0,
         configuration: Sequence[str] | None = None,
         recon_focus: float = 0.0,
+        velocity_frames: int | None = None,
     ) -> None:
         obs_shape = tuple(int(s) for s in obs_shape)
         if (
@@ -147,6 +153,17 @@ class FrameAE(WorldModel):
             raise ValueError(
                 f"obs_shape={obs_shape} must be (frames >= 2, H, W): FrameAE reads the velocity "
                 "from the last two frames (use a ccmbrl pixel env with frames=2)"
+            )
+        window = 2 if velocity_frames is None else velocity_frames
+        if (
+            isinstance(window, bool)
+            or not isinstance(window, int)
+            or not 2 <= window <= obs_shape[0]
+        ):
+            raise ValueError(
+                f"velocity_frames={velocity_frames!r} must be an integer from 2 to the "
+                f"observation's {obs_shape[0]} frames: pass e.g. velocity_frames=2, or make the "
+                "env with more frames (gym.make(id, frames=5))"
             )
         if configuration is not None:
             position_code = ConfigurationPosition(configuration)
@@ -187,6 +204,12 @@ class FrameAE(WorldModel):
         self.keypoint_temperature = float(keypoint_temperature)
         self.configuration = configuration
         self.recon_focus = float(recon_focus)
+        self.velocity_frames = int(window)
+        # Least-squares slope of W equally spaced codes as a weighted sum of the W − 1 successive
+        # per-frame velocities: weights ∝ j (W − j), j = 1 … W − 1 (one weight of 1 for W = 2).
+        j = torch.arange(1, window, dtype=torch.float32)
+        slope = j * (window - j)
+        self.register_buffer("slope_weights", slope / slope.sum(), persistent=False)
         self.downsample, self.blur, self.encoder_kind = int(downsample), float(blur), encoder
         self.frame_shape = pixels.frame_shape
         self.pixels = pixels
@@ -283,6 +306,7 @@ class FrameAE(WorldModel):
             "keypoint_temperature": self.keypoint_temperature,
             **({"configuration": list(self.configuration)} if self.configuration else {}),
             **({"recon_focus": self.recon_focus} if self.recon_focus else {}),
+            **({"velocity_frames": self.velocity_frames} if self.velocity_frames > 2 else {}),
         }
 
     # -- codes ---------------------------------------------------------------------------------
@@ -305,15 +329,29 @@ class FrameAE(WorldModel):
         """The position code ``steps`` frames before ``e_now`` at the (unscaled) velocity."""
         return self.velocity_code.earlier(e_now, vel, steps)
 
+    def window_latent(self, e: torch.Tensor) -> torch.Tensor:
+        """The latent of the codes of the velocity window: the last code and the least-squares
+        slope of the window's per-frame velocities (for two codes, the velocity coding itself).
+
+        :param e: codes ``(..., velocity_frames, k)``, oldest first
+        :return: latents ``(..., latent_dim)``
+        """
+        if e.shape[-2] == 2:
+            return self.velocity_code(e[..., 0, :], e[..., 1, :])
+        steps = [self.velocity_code(e[..., i, :], e[..., i + 1, :]) for i in range(e.shape[-2] - 1)]
+        vel = sum(w * self.velocity_code.split(z)[1] for w, z in zip(self.slope_weights, steps))
+        e_now = self.velocity_code.split(steps[-1])[0]
+        return torch.cat([e_now, self.velocity_code.scale * vel], -1)
+
     def encode(self, obs: torch.Tensor) -> torch.distributions.Normal:
-        """A point mass at ``[e(x_t), s · (e(x_t) − e(x_{t-1}))]`` (or the angle form).
+        """A point mass at ``[e(x_t), s · (e(x_t) − e(x_{t-1}))]`` (or the angle form; with
+        ``velocity_frames > 2`` the velocity is the slope over the window).
 
         :param obs: observations ``(..., F, H, W)``, uint8 or float in [0, 1]
         :return: Normal with batch shape ``(..., latent_dim)``
         """
         x = self.preprocess(obs)
-        e = self.encode_frames(x[..., -2:, :, :])
-        z = self.velocity_code(e[..., 0, :], e[..., 1, :])
+        z = self.window_latent(self.encode_frames(x[..., -self.velocity_frames :, :, :]))
         return torch.distributions.Normal(z, torch.full_like(z, 1e-6), validate_args=False)
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
@@ -397,14 +435,14 @@ class FrameAE(WorldModel):
         :param chunk: transitions encoded at a time (bounds the memory)
         :return: tensors of first dimension N
         """
-        chunks = []
+        chunks, w = [], self.velocity_frames
         for i in range(0, len(data["obs"]), chunk):
             obs, nxt = data["obs"][i : i + chunk], data["next_obs"][i : i + chunk]
             with torch.no_grad():
-                e = self.encode_frames(torch.cat([obs[:, -2:], nxt[:, -1:]], 1))
+                e = self.encode_frames(torch.cat([obs[:, -w:], nxt[:, -1:]], 1))
             out = {
-                "obs": self.velocity_code(e[:, 0], e[:, 1]),
-                "next_obs": self.velocity_code(e[:, 1], e[:, 2]),
+                "obs": self.window_latent(e[:, :w]),
+                "next_obs": self.window_latent(e[:, 1:]),
                 "action": data["action"][i : i + chunk],
             }
             for key in ("reward", "terminated"):
@@ -423,15 +461,17 @@ class FrameAE(WorldModel):
         self.mean_frame.copy_(self.pixels(data["obs"][rows][:, -1].to(self.device)).mean(0))
 
     def loss(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, Any]]:
-        """Bernoulli cross-entropy of the three frames ``x_{t-1}, x_t, x_{t+1}`` reconstructed
-        from their own codes (the encoder's objective; the dynamics are fitted on the frozen
-        codes by :func:`ccmbrl.recipes.fit_dynamics`, which :func:`~ccmbrl.recipes.train_model`
-        runs next).
+        """Bernoulli cross-entropy of the frames of the velocity window and the next frame
+        (``x_{t-1}, x_t, x_{t+1}`` by default) reconstructed from their own codes (the encoder's
+        objective; the dynamics are fitted on the frozen codes by
+        :func:`ccmbrl.recipes.fit_dynamics`, which :func:`~ccmbrl.recipes.train_model` runs
+        next).
 
         :param batch: ``obs``, ``action``, ``next_obs``
         :return: ``(loss, info)``
         """
-        frames = torch.cat([batch["obs"][:, -2:], batch["next_obs"][:, -1:]], 1)
+        w = self.velocity_frames
+        frames = torch.cat([batch["obs"][:, -w:], batch["next_obs"][:, -1:]], 1)
         x = self.pixels(frames.to(self.device))
         e = self._code(x)
         logits = self._frame_logits(e)
@@ -443,8 +483,8 @@ class FrameAE(WorldModel):
             err = (torch.sigmoid(logits) - x).abs().detach() + 1e-3
             w = err.pow(self.recon_focus)
             bce = bce * (w / w.mean(-1, keepdim=True))
-        recon = bce.flatten(1).sum(1).mean() / 3.0
-        z = self.velocity_code(e[:, 0], e[:, 1])
+        recon = bce.flatten(1).sum(1).mean() / (w + 1)
+        z = self.window_latent(e[:, :w])
         return recon, {"train/reconstruction": recon.item(), "_z": z}
 
 

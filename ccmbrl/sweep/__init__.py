@@ -51,6 +51,7 @@ from ccmbrl.sweep.cells import (
     run_cell,
 )
 from ccmbrl.sweep.config import (
+    DEFAULT_GRID,
     NAMED_PRESETS,
     OBJECTIVES,
     PAPER_BETAS,
@@ -58,6 +59,7 @@ from ccmbrl.sweep.config import (
     PRESETS,
     PROTOCOLS,
     QUICK,
+    QUICK_GRID,
     SweepConfig,
     make_config,
     parse_betas,
@@ -80,6 +82,8 @@ __all__ = [
     "NAMED_PRESETS",
     "OBJECTIVES",
     "PAPER_BETAS",
+    "DEFAULT_GRID",
+    "QUICK_GRID",
     "PRESETS",
     "PRESET_PROTOCOLS",
     "PROTOCOLS",

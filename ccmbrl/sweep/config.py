@@ -16,6 +16,8 @@ __all__ = [
     "NAMED_PRESETS",
     "OBJECTIVES",
     "PAPER_BETAS",
+    "DEFAULT_GRID",
+    "QUICK_GRID",
     "PRESETS",
     "PRESET_PROTOCOLS",
     "PROTOCOLS",
@@ -39,6 +41,12 @@ OBJECTIVES = ("quadratic", "return")
 
 #: Paper's pendulum β list.
 PAPER_BETAS = (0.0, 0.0005, 0.005, 0.05, 0.5, 0.7, 0.9, 1.0, 5.0)
+
+#: ``ccmbrl sweep``'s grid where ``--betas`` / ``--seeds`` are not given: the paper's β list on
+#: 3 seeds, and with ``--quick`` the smallest paired grid (β = 0 against the paper's β = 0.5 on
+#: 2 seeds), so that ``--quick`` stays a run of minutes whatever the preset.
+DEFAULT_GRID = {"betas": PAPER_BETAS, "seeds": 3}
+QUICK_GRID = {"betas": (0.0, 0.5), "seeds": 2}
 
 
 @dataclass(frozen=True)
@@ -198,7 +206,7 @@ NAMED_PRESETS: dict[str, SweepConfig] = {
 PRESET_PROTOCOLS: dict[str, str] = {"frameae": "refit", "paper": "scratch"}
 
 
-#: Overrides of ``--quick`` (a 2-β, 1-seed sweep in a few minutes) and of ``ccmbrl demo``.
+#: Overrides of ``--quick`` (with :data:`QUICK_GRID`, a sweep of minutes) and of ``ccmbrl demo``.
 QUICK = {
     "n_train": 3_000,
     "n_eval_data": 500,
