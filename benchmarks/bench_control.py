@@ -33,7 +33,7 @@ pendulum or cart-pole, the JSON goes to ``control_<envs>.json``.
 
     .venv/bin/python benchmarks/bench_control.py [--quick] [--no-e2c] [--seed 0]
     .venv/bin/python benchmarks/bench_control.py --envs acrobot,mountaincar-continuous \
-        [--transitions 15000] [--episodes 5] [--frame-ae-kwargs JSON]
+        [--transitions 15000] [--episodes 5] [--frame-ae-kwargs JSON] [--env-kwargs JSON]
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ def base_spec(env_id, protocol, n_data, steps, n_starts, args, *, dt=None, horiz
     """The spec every row of one table shares: the env, the data, the planner and the protocol
     (planner and start states at seed 0, the data and models at ``--seed``)."""
     return xp.ExperimentSpec(
-        env=xp.EnvSpec(env_id, {"dt": dt} if dt else {}),
+        env=xp.EnvSpec(env_id, {**({"dt": dt} if dt else {}), **args.env_kwargs}),
         data=xp.DataSpec(n=n_data),
         planner=xp.PlannerSpec(DEFAULT_PLANNER, horizon=horizon, seed=0),
         protocol=xp.ProtocolSpec(protocol, n_starts=n_starts, steps=steps, seed=0),
@@ -303,6 +303,10 @@ def main() -> None:
                         help="FrameAE keyword arguments over the task's, as JSON (episode envs)")
     parser.add_argument("--horizon", type=int, default=None,
                         help="planning horizon of the episode envs (default: the task's)")
+    parser.add_argument("--env-kwargs", type=json.loads, default={},
+                        help="gym.make keyword arguments of every pixel env, as JSON (e.g. "
+                             "'{\"frames\": 5}' with --frame-ae-kwargs "
+                             "'{\"velocity_frames\": 5}')")
     parser.add_argument("--rows", default="state,pixel",
                         help="learned rows of the episode envs (random actions always run)")
     # fmt: on
@@ -314,8 +318,10 @@ def main() -> None:
     args.rows = {r.strip() for r in args.rows.split(",") if r.strip()}
     if args.rows - {"state", "pixel"}:
         parser.error(f"--rows {sorted(args.rows)}: use state, pixel or both")
-    if not isinstance(args.frame_ae_kwargs, dict):
-        parser.error(f"--frame-ae-kwargs {args.frame_ae_kwargs!r} must be a JSON object")
+    for flag in ("frame_ae_kwargs", "env_kwargs"):
+        if not isinstance(getattr(args, flag), dict):
+            name = "--" + flag.replace("_", "-")
+            parser.error(f"{name} {getattr(args, flag)!r} must be a JSON object")
     torch.set_num_threads(1)  # measured: planning is fastest on 1 thread (docs/planners.md)
     n_data = 1_000 if args.quick else 15_000
     n_starts, steps = (2, 10) if args.quick else (10, 50)
@@ -334,6 +340,8 @@ def main() -> None:
     command = "python benchmarks/bench_control.py" + (" --quick" if args.quick else "")
     if envs != list(PROTOCOL_ENVS):
         command += f" --envs {','.join(envs)}"
+    if args.env_kwargs:
+        command += f" --env-kwargs '{json.dumps(args.env_kwargs)}'"
     if any(k in EPISODE_ENVS for k in envs):
         command += f" --transitions {args.transitions} --episodes {args.episodes}"
         if args.frame_ae_kwargs:
@@ -351,7 +359,9 @@ def main() -> None:
         summary=summary,
     )
     protocol_tables = any(k in PROTOCOL_ENVS for k in envs)
-    tag = "".join(f"_{k}{v}" for k, v in sorted(args.frame_ae_kwargs.items()))
+    tag = "".join(
+        f"_{k}{v}" for k, v in sorted({**args.env_kwargs, **args.frame_ae_kwargs}.items())
+    )
     tag += f"_h{args.horizon}" if args.horizon else ""
     tag += "" if args.rows == {"state", "pixel"} else "_" + "_".join(sorted(args.rows))
     tag = "".join(c for c in tag if c.isalnum() or c in "_.")  # a file name

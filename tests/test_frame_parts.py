@@ -352,14 +352,17 @@ def test_a_window_of_two_frames_is_the_frame_difference_of_the_last_two():
     torch.testing.assert_close(five.encode(obs).mean, two.encode(obs[:, -2:]).mean)
 
 
-def test_a_velocity_window_trains_saves_and_loads(tmp_path):
+@pytest.mark.parametrize("focus", [0.0, 1.0])
+def test_a_velocity_window_trains_saves_and_loads(tmp_path, focus):
     torch.manual_seed(0)
-    model = FrameAE(SHAPE5, 1, hidden=8, dynamics_kwargs={"hidden": 8}, velocity_frames=4)
+    model = FrameAE(
+        SHAPE5, 1, hidden=8, dynamics_kwargs={"hidden": 8}, velocity_frames=4, recon_focus=focus
+    )
     obs = _obs5(8)
     batch = {"obs": obs, "next_obs": torch.roll(obs, 1, 0), "action": torch.zeros(8, 1)}
     loss, info = model.loss(batch)
     loss.backward()
-    assert info["_z"].shape == (8, model.latent_dim) and torch.isfinite(loss)
+    assert loss.shape == () and info["_z"].shape == (8, model.latent_dim) and torch.isfinite(loss)
     # the window's oldest frame (obs[:, 1]) is in the loss, the frame before it is not
     for frame, moves in ((0, False), (1, True)):
         other = obs.clone()

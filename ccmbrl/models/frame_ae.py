@@ -470,8 +470,8 @@ class FrameAE(WorldModel):
         :param batch: ``obs``, ``action``, ``next_obs``
         :return: ``(loss, info)``
         """
-        w = self.velocity_frames
-        frames = torch.cat([batch["obs"][:, -w:], batch["next_obs"][:, -1:]], 1)
+        window = self.velocity_frames
+        frames = torch.cat([batch["obs"][:, -window:], batch["next_obs"][:, -1:]], 1)
         x = self.pixels(frames.to(self.device))
         e = self._code(x)
         logits = self._frame_logits(e)
@@ -483,8 +483,8 @@ class FrameAE(WorldModel):
             err = (torch.sigmoid(logits) - x).abs().detach() + 1e-3
             w = err.pow(self.recon_focus)
             bce = bce * (w / w.mean(-1, keepdim=True))
-        recon = bce.flatten(1).sum(1).mean() / (w + 1)
-        z = self.window_latent(e[:, :w])
+        recon = bce.flatten(1).sum(1).mean() / (window + 1)
+        z = self.window_latent(e[:, :window])
         return recon, {"train/reconstruction": recon.item(), "_z": z}
 
 
