@@ -375,7 +375,7 @@ class MPCAgent(BaseAlgorithm):
         if self._world_model_init is not None:
             model, self._world_model_init = self._world_model_init, None
         elif self.world_model_config is not None:
-            model = self.world_model_class(**self.world_model_config)
+            model = self.world_model_class.from_config(self.world_model_config)
         else:
             task = facts.task if facts is not None else TASKS.get(self.base_env_id or "")
             # the task's facts (termination, latent topology), then the user's arguments

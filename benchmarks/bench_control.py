@@ -13,11 +13,11 @@ on the same start states; each row is an experiment spec run with the steps of
   dynamics), so time-in-goal can be at most ``(steps − n_min + 1) / steps``;
 - cart-pole balance (the ``cartpole`` protocol, 50 steps), as a fraction of the oracle's.
 
-Rows: ``StateOracle`` (true dynamics and reward), ``MLP`` (learned on the true state from 15,000
-uniform transitions), ``FrameAE`` (learned from two 48×48 frames, 15,000 transitions, the
-default pixel model and recipe), and ``E2C`` (the paper's model on its latent quadratic cost).
-Training wall time and ms per planning step (1 thread) beside each. Writes
-benchmarks/results/control.json.
+Rows: ``StateOracle`` (true dynamics and reward), random actions (the floor a learned row must
+clear), ``MLP`` (learned on the true state from 15,000 uniform transitions), ``FrameAE`` (learned
+from the env's frames, 15,000 transitions, the default pixel model and recipe), and ``E2C``
+(the paper's model on its latent quadratic cost). Training wall time and ms per planning step
+(1 thread) beside each. Writes benchmarks/results/control.json.
 
 ``--envs`` picks the tables (default ``pendulum,cartpole``, the two above). ``acrobot``,
 ``mountaincar-continuous`` and ``mountaincar`` (issue 17) have no protocol and no oracle; their
@@ -108,6 +108,9 @@ def run_task(env_id, dt, n_data, steps, n_starts, args):
     env = xp.make_env(spec)
     rows = {}
     rows["StateOracle"], oracle = learned_row(spec, env, None, name=xp.ORACLE)
+    # the floor a learned row must clear: on the cart-pole, random pushes already keep the pole
+    # up for a third of the 50 steps from the protocol's starts
+    rows["random actions"], _ = learned_row(spec, env, None, name=xp.RANDOM)
     ds = xp.make_dataset(spec, env)
     quick = args.quick
     rows["MLP (state)"], _ = learned_row(spec, env, ds, name="MLP", observation="state",

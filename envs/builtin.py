@@ -81,6 +81,9 @@ CARTPOLE = EnvRecord(
     limits=_CARTPOLE_LIMITS,
     pixel_id="ccmbrl/PixelCartPole-v1",
     image_size=(80, 80),
+    # two frames, although the pole's tip moves a fraction of a pixel per frame: five (the
+    # velocity as a slope) did not lift control above random pushes and doubled the training
+    # (docs/why-control.md §8)
     renderer=CartPoleRenderer(),
     # inside the termination limits, with the speeds a random policy reaches
     state_sampler=box_sampler([-2.4, -2.0, -0.2095, -2.5], [2.4, 2.0, 0.2095, 2.5]),
@@ -125,6 +128,7 @@ MOUNTAIN_CAR_CONTINUOUS = EnvRecord(
     configuration=("linear",),
     pixel_id="ccmbrl/PixelMountainCarContinuous-v0",
     image_size=(64, 64),
+    frames=5,  # pooled, the car moves at most a pixel or two per step, far less near rest
     renderer=MountainCarRenderer(goal_position=_FLAG),
     state_sampler=_CAR_BOX,
 )
@@ -137,6 +141,7 @@ MOUNTAIN_CAR = EnvRecord(
     configuration=("linear",),
     pixel_id="ccmbrl/PixelMountainCar-v0",
     image_size=(64, 64),
+    frames=5,  # the same car and frames as MountainCarContinuous-v0
     renderer=MountainCarRenderer(goal_position=0.5),
     state_sampler=_CAR_BOX,
 )

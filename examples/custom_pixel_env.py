@@ -3,7 +3,7 @@
 The state is a position and a velocity, not an angle, and ccmbrl ships no task for it: the agent
 builds its general default pixel model (a flat keypoint code) and plans on its predicted return.
 
-python examples/custom_pixel_env.py --timesteps 1500 --eval-episodes 10
+python examples/custom_pixel_env.py --timesteps 1500 --eval-episodes 10 [--frames 5]
 """
 
 from __future__ import annotations
@@ -87,11 +87,17 @@ def main() -> None:
     parser.add_argument("--timesteps", type=int, default=1_500)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--frames",
+        type=int,
+        default=2,
+        help="frames per observation; the velocity is read from all",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)  # planning is many small ops: one thread is fastest
     register()
 
-    eval_env = Monitor(gym.make(PIXEL_ENV_ID))
+    eval_env = Monitor(gym.make(PIXEL_ENV_ID, frames=args.frames))
     eval_env.action_space.seed(args.seed)
     n = args.eval_episodes
     random_returns = []
@@ -102,7 +108,8 @@ def main() -> None:
             _, r, terminated, truncated, _ = eval_env.step(eval_env.action_space.sample())
             total, done = total + float(r), terminated or truncated
         random_returns.append(total)
-    agent = MPCAgent(env=PIXEL_ENV_ID, seed=args.seed)
+    # the default pixel model reads the velocity from every frame (a slope over more than two)
+    agent = MPCAgent(env=gym.make(PIXEL_ENV_ID, frames=args.frames), seed=args.seed)
     print(f"world model: {type(agent.world_model).__name__} {agent.world_model.config()}")
     agent.learn(total_timesteps=args.timesteps)
     eval_env.reset(seed=1_000)

@@ -178,7 +178,7 @@ def test_agent_refuses_bad_goal_state_and_horizon(kwargs, match):
 
 def test_agent_refuses_an_env_of_another_base_env_with_the_same_spaces(tmp_path):
     acrobot = gym.make("ccmbrl/PixelAcrobot-v1", max_episode_steps=8)
-    car = gym.make("ccmbrl/PixelMountainCar-v0", max_episode_steps=8)
+    car = gym.make("ccmbrl/PixelMountainCar-v0", max_episode_steps=8, frames=2)
     assert acrobot.observation_space == car.observation_space
     assert acrobot.action_space == car.action_space
     agent = MPCAgent(

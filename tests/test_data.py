@@ -19,7 +19,7 @@ from ccmbrl.data import (
     space_from_json,
     space_to_json,
 )
-from ccmbrl.envs import BUILTIN_PIXEL_ENVS, RENDERERS, register_pixel_env
+from ccmbrl.envs import BUILTIN_PIXEL_ENVS, RENDERERS, get_env_record, register_pixel_env
 
 IDS = list(BUILTIN_PIXEL_ENVS)
 
@@ -34,15 +34,16 @@ def test_uniform_shapes_dtypes_and_frames(env_id):
     base_id, size = BUILTIN_PIXEL_ENVS[env_id]
     ds = collect(env_id, 40, seed=1)
     env = gym.make(env_id)
+    frames = get_env_record(base_id).frames
     assert len(ds) == 40 and ds.env_id == env_id
-    assert ds.obs.shape == ds.next_obs.shape == (40, 2, *size) and ds.obs.dtype == torch.uint8
+    assert ds.obs.shape == ds.next_obs.shape == (40, frames, *size) and ds.obs.dtype == torch.uint8
     assert ds.state.dtype == ds.next_state.dtype == torch.float64
     assert ds.reward.dtype == torch.float32 and ds.terminated.dtype == torch.bool
     if isinstance(env.action_space, gym.spaces.Discrete):
         assert ds.action.dtype == torch.int64 and ds.action.shape == (40,)
     else:
         assert ds.action.dtype == torch.float32 and ds.action.shape == (40, 1)
-    assert torch.equal(ds.next_obs[:, 0], ds.obs[:, 1])  # the current frame moves to slot 0
+    assert torch.equal(ds.next_obs[:, :-1], ds.obs[:, 1:])  # every frame moves one slot down
     render = RENDERERS[base_id]
     for i in range(3):
         np.testing.assert_array_equal(ds.obs[i, -1].numpy(), render(ds.state[i].numpy(), size))

@@ -16,6 +16,7 @@ from ccmbrl.envs import (
     RENDERERS,
     PixelObservation,
     base_env_id,
+    get_env_record,
     get_state_sampler,
     register_pixel_env,
     register_state_sampler,
@@ -58,17 +59,18 @@ def test_check_env_passes(env_id):
 def test_shapes_dtype_frame_order_and_state(env_id):
     base_id, size = BUILTIN_PIXEL_ENVS[env_id]
     env = gym.make(env_id)
-    assert env.observation_space == gym.spaces.Box(0, 255, (2, *size), np.uint8)
+    frames = get_env_record(base_id).frames
+    assert env.observation_space == gym.spaces.Box(0, 255, (frames, *size), np.uint8)
     assert env.spec.max_episode_steps == gym.spec(base_id).max_episode_steps
     obs, info = env.reset(seed=3)
-    assert obs.shape == (2, *size) and obs.dtype == np.uint8
-    assert np.array_equal(obs[0], obs[1])  # padded on reset by repetition
+    assert obs.shape == (frames, *size) and obs.dtype == np.uint8
+    assert all(np.array_equal(obs[0], f) for f in obs)  # padded on reset by repetition
     assert info["state"].dtype == np.float64
     np.testing.assert_array_equal(obs[-1], RENDERERS[base_id](info["state"], size))
     for _ in range(3):
         prev = obs
         obs, _, term, trunc, info = env.step(env.action_space.sample())
-        assert np.array_equal(obs[0], prev[1])  # frame 0 is the previous image
+        assert np.array_equal(obs[:-1], prev[1:])  # the stack moves one frame on
         np.testing.assert_array_equal(obs[-1], RENDERERS[base_id](info["state"], size))
         np.testing.assert_array_equal(info["state"], env.unwrapped.state)
         if term or trunc:

@@ -344,12 +344,28 @@ def test_the_velocity_window_is_the_least_squares_slope_of_its_codes(window, lay
 
 def test_a_window_of_two_frames_is_the_frame_difference_of_the_last_two():
     torch.manual_seed(0)
-    five = FrameAE(SHAPE5, 1, hidden=8)
+    five = FrameAE(SHAPE5, 1, hidden=8, velocity_frames=2)
     two = FrameAE((2, *SHAPE[1:]), 1, hidden=8)
     two.load_state_dict(five.state_dict())
     obs = _obs5()
-    assert five.velocity_frames == 2 and "velocity_frames" not in five.config()
+    assert five.config()["velocity_frames"] == 2 == two.velocity_frames
     torch.testing.assert_close(five.encode(obs).mean, two.encode(obs[:, -2:]).mean)
+
+
+def test_the_window_is_every_frame_the_env_stacks_and_an_old_file_keeps_two(tmp_path):
+    torch.manual_seed(0)
+    model = FrameAE(SHAPE5, 1, hidden=8, dynamics_kwargs={"hidden": 8})
+    assert model.velocity_frames == 5 and model.config()["velocity_frames"] == 5
+    env = gym.make("ccmbrl/PixelMountainCarContinuous-v0")  # an env that stacks five
+    assert FrameAE.for_env(env, hidden=8).velocity_frames == env.observation_space.shape[0] == 5
+    env.close()
+    # a file written before the window existed has no velocity_frames: it read the last two
+    old = {k: v for k, v in model.config().items() if k != "velocity_frames"}
+    assert FrameAE.from_config(old).velocity_frames == 2
+    path = model.save(tmp_path / "m")
+    loaded = WorldModel.load(path)
+    assert loaded.velocity_frames == 5
+    torch.testing.assert_close(loaded.encode(_obs5()).mean, model.encode(_obs5()).mean)
 
 
 @pytest.mark.parametrize("focus", [0.0, 1.0])

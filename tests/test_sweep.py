@@ -1,6 +1,7 @@
 """Tests of ccmbrl.sweep: protocols, honest caches, the report files, the Ray backend."""
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -300,6 +301,20 @@ def test_settings_compare_as_they_read_back_from_json():
     s = sweep.cell_settings(cfg, "finetune", 0.5, 0)
     assert s == json.loads(json.dumps(s)) and s["planner_kwargs"]["shape"] == [2, 3]
     assert sweep.settings_hash(s) == sweep.settings_hash(dict(reversed(list(s.items()))))
+
+
+def test_the_cache_records_a_stack_deeper_than_two_frames():
+    from ccmbrl.sweep.layout import _base_settings, _data_settings
+
+    car = sweep.make_config("ccmbrl/PixelMountainCarContinuous-v0")  # stacks five frames
+    pend = sweep.make_config("ccmbrl/PixelPendulum-v1")
+    for settings in (sweep.cell_settings(car, "finetune", 0.0, 0), _base_settings(car, 0),
+                     _data_settings(car, 0, "train")):  # fmt: skip
+        assert settings["env_kwargs"]["frames"] == 5  # never a two-frame cell reused for five
+    # two frames (every result before the deeper stacks) leave the settings and hashes as they were
+    assert "frames" not in sweep.cell_settings(pend, "finetune", 0.0, 0)["env_kwargs"]
+    two = dataclasses.replace(car, env_kwargs={"frames": 2})
+    assert sweep.cell_settings(two, "finetune", 0.0, 0)["env_kwargs"] == {"frames": 2}
 
 
 # -- the refit protocol (decoupled models: FrameAE) ----------------------------------------------

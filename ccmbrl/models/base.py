@@ -393,6 +393,16 @@ class WorldModel(nn.Module):
             "latent_dim": self.latent_dim,
         }
 
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> WorldModel:
+        """Rebuild the model from :meth:`config` as saved (:meth:`load`, an agent zip). A class
+        whose defaults moved overrides it to give a file written before the move its old meaning.
+
+        :param config: the saved constructor arguments
+        :return: the model (untrained weights)
+        """
+        return cls(**config)
+
     # -- construction from an env ---------------------------------------------------------------
 
     @classmethod
@@ -543,7 +553,7 @@ class WorldModel(nn.Module):
         if not isinstance(config, dict):
             raise ValueError(f"{str(path)!r} has config={config!r}, not a dict: save it again")
         try:
-            model = model_cls(**config)
+            model = model_cls.from_config(config)
         except (TypeError, ValueError) as e:
             raise ValueError(
                 f"{str(path)!r} holds a {payload['class']} config this ccmbrl cannot build ({e}): "

@@ -174,6 +174,7 @@ class E2C(ConvWorldModel):
                 circle=circle,
                 velocity=velocity,
                 velocity_scale=velocity_scale,
+                velocity_frames=2,  # E2C's bound is written for one pair of frames
                 dynamics_kwargs={"hidden": 1, "layers": 1, "reward": False},
             )
             arch, n = "frames", frames.latent_dim

@@ -91,10 +91,12 @@ class FrameAE(WorldModel):
         cross-entropy is weighted by ``|p − x|^γ`` (detached, mean weight 1 per frame), so the
         gradient goes to the pixels the code does not yet explain; 0 (default): the plain loss
     :param velocity_frames: how many of the observation's last frames read the velocity: the
-        least-squares slope of their codes over time (``None`` or 2: the difference of the last
-        two; at most the env's ``frames``). A longer window averages out the code's noise where
-        a part moves a fraction of a pixel per frame, at the price of a velocity that lags by
-        ``(velocity_frames − 2) / 2`` frames; every frame of the window is reconstructed
+        least-squares slope of their codes over time (2: the difference of the last two;
+        ``None``, the default: every frame the env stacks, so the env's ``frames`` decides). A
+        longer window averages out the code's noise where a part moves a fraction of a pixel
+        per frame (the mountain cars' pixel envs stack 5 frames), at the
+        price of a velocity that lags by ``(velocity_frames − 2) / 2`` frames; every frame of
+        the window is reconstructed
     """
 
     #: The recipe of :func:`ccmbrl.recipes.train_model`: 15 epochs of the autoencoder, then 60
@@ -154,7 +156,7 @@ class FrameAE(WorldModel):
                 f"obs_shape={obs_shape} must be (frames >= 2, H, W): FrameAE reads the velocity "
                 "from the last two frames (use a ccmbrl pixel env with frames=2)"
             )
-        window = 2 if velocity_frames is None else velocity_frames
+        window = obs_shape[0] if velocity_frames is None else velocity_frames
         if (
             isinstance(window, bool)
             or not isinstance(window, int)
@@ -306,8 +308,18 @@ class FrameAE(WorldModel):
             "keypoint_temperature": self.keypoint_temperature,
             **({"configuration": list(self.configuration)} if self.configuration else {}),
             **({"recon_focus": self.recon_focus} if self.recon_focus else {}),
-            **({"velocity_frames": self.velocity_frames} if self.velocity_frames > 2 else {}),
+            "velocity_frames": self.velocity_frames,
         }
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> FrameAE:
+        """Rebuild from a saved config; a file written before ``velocity_frames`` read the
+        velocity from the last two frames, whatever the observation held.
+
+        :param config: the saved constructor arguments
+        :return: the model
+        """
+        return cls(**{"velocity_frames": 2, **config})
 
     # -- codes ---------------------------------------------------------------------------------
     def _code(self, pixels: torch.Tensor) -> torch.Tensor:

@@ -55,9 +55,27 @@ def _jsonable(settings: dict[str, Any]) -> dict[str, Any]:
 _LATER_DEFAULTS: dict[str, Any] = {"objective": "quadratic"}
 
 
+def _env_kwargs(cfg: SweepConfig) -> dict[str, Any]:
+    """The env's keyword arguments as the cache records them: with the pixel env's stack depth
+    where its registration stacks more than the two frames of every result before stacks of
+    five (so those results keep their hashes, and none trained on two frames is reused for
+    five)."""
+    import gymnasium as gym
+
+    import ccmbrl  # noqa: F401  (registers the ccmbrl/ ids)
+
+    kwargs = dict(cfg.env_kwargs)
+    if "frames" not in kwargs and cfg.env_id in gym.registry:
+        frames = gym.spec(cfg.env_id).kwargs.get("frames", 2)
+        if frames != 2:
+            kwargs["frames"] = frames
+    return kwargs
+
+
 def _config_dict(cfg: SweepConfig) -> dict[str, Any]:
-    """The config's fields, less those of :data:`_LATER_DEFAULTS` at their old value."""
-    d = dataclasses.asdict(cfg)
+    """The config's fields, less those of :data:`_LATER_DEFAULTS` at their old value, with the
+    env's keyword arguments of :func:`_env_kwargs`."""
+    d = {**dataclasses.asdict(cfg), "env_kwargs": _env_kwargs(cfg)}
     return {k: v for k, v in d.items() if not (k in _LATER_DEFAULTS and v == _LATER_DEFAULTS[k])}
 
 
@@ -98,7 +116,7 @@ def _data_settings(cfg: SweepConfig, seed: int, split: str) -> dict[str, Any]:
         {
             "ccmbrl": _version(),
             "env_id": cfg.env_id,
-            "env_kwargs": cfg.env_kwargs,
+            "env_kwargs": _env_kwargs(cfg),
             size: int(getattr(cfg, size)),
             "sampler": "uniform",
             "split": split,
@@ -108,10 +126,11 @@ def _data_settings(cfg: SweepConfig, seed: int, split: str) -> dict[str, Any]:
 
 
 def _base_settings(cfg: SweepConfig, seed: int) -> dict[str, Any]:
-    keys = ("env_id", "env_kwargs", "model", "model_kwargs", "n_train", "epochs_base",
-            "batch_size", "lr", "loss_kwargs")  # fmt: skip
+    keys = ("env_id", "model", "model_kwargs", "n_train", "epochs_base", "batch_size", "lr",
+            "loss_kwargs")  # fmt: skip
+    settings = {k: getattr(cfg, k) for k in keys}
     return _jsonable(
-        {"ccmbrl": _version(), **{k: getattr(cfg, k) for k in keys}, "seed": int(seed)}
+        {"ccmbrl": _version(), **settings, "env_kwargs": _env_kwargs(cfg), "seed": int(seed)}
     )
 
 
