@@ -56,10 +56,9 @@ _LATER_DEFAULTS: dict[str, Any] = {"objective": "quadratic"}
 
 
 def _env_kwargs(cfg: SweepConfig) -> dict[str, Any]:
-    """The env's keyword arguments as the cache records them: with the pixel env's stack depth
-    where its registration stacks more than the two frames of every result before stacks of
-    five (so those results keep their hashes, and none trained on two frames is reused for
-    five)."""
+    """The env's keyword arguments as the cache records them: with the pixel env's registered
+    stack depth where it is not two. Every result before deeper stacks existed had two, so
+    those keep their hashes, and a model trained on two frames is never reused for five."""
     import gymnasium as gym
 
     import ccmbrl  # noqa: F401  (registers the ccmbrl/ ids)
