@@ -94,9 +94,9 @@ class FrameAE(WorldModel):
         least-squares slope of their codes over time (2: the difference of the last two;
         ``None``, the default: every frame the env stacks, so the env's ``frames`` decides). A
         longer window averages out the code's noise where a part moves a fraction of a pixel
-        per frame (the mountain cars' pixel envs stack 5 frames), at the
-        price of a velocity that lags by ``(velocity_frames − 2) / 2`` frames; every frame of
-        the window is reconstructed
+        per frame (the mountain cars' pixel envs stack 5 frames), at the price of a velocity
+        that lags by ``(velocity_frames − 2) / 2`` frames; every frame of the window is
+        reconstructed
     """
 
     #: The recipe of :func:`ccmbrl.recipes.train_model`: 15 epochs of the autoencoder, then 60
@@ -474,8 +474,8 @@ class FrameAE(WorldModel):
 
     def loss(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, Any]]:
         """Bernoulli cross-entropy of the frames of the velocity window and the next frame
-        (``x_{t-1}, x_t, x_{t+1}`` by default) reconstructed from their own codes (the encoder's
-        objective; the dynamics are fitted on the frozen codes by
+        (``x_{t-1}, x_t, x_{t+1}`` for a window of two) reconstructed from their own codes (the
+        encoder's objective; the dynamics are fitted on the frozen codes by
         :func:`ccmbrl.recipes.fit_dynamics`, which :func:`~ccmbrl.recipes.train_model` runs
         next).
 
