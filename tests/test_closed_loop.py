@@ -125,6 +125,41 @@ def test_zero_and_random_baselines():
     assert isinstance(ev.ZeroController(space), ev.Controller)
 
 
+class _Recorder:
+    """A state controller that records the states it was given and acts with zero torque."""
+
+    def __init__(self) -> None:
+        self.seen, self.resets = [], []
+
+    def reset(self, seed=None) -> None:
+        self.resets.append(seed)
+
+    def act(self, obs, info):
+        self.seen.append(np.array(info["state"]))
+        return np.zeros(1, dtype=np.float32)
+
+
+def test_state_noise_controller_perturbs_only_the_state_it_is_told_to():
+    env = gym.make("ccmbrl/PixelPendulum-v1")
+    inner = _Recorder()
+    noisy = ev.StateNoiseController(inner, [0.0, 0.5], seed=3)
+    ro = ev.run_episode(noisy, env, np.array([0.2, 0.0]), 6, seed=4)
+    seen = np.stack(inner.seen)
+    np.testing.assert_array_equal(seen[:, 0], ro.states[:-1, 0])  # std 0: exact
+    err = seen[:, 1] - ro.states[:-1, 1]
+    assert np.all(err != 0) and 0.1 < err.std() < 2.0
+    assert inner.resets[-1] == 4
+    again = _Recorder()
+    ev.run_episode(ev.StateNoiseController(again, [0.0, 0.5]), env, np.array([0.2, 0.0]), 6, seed=4)
+    np.testing.assert_array_equal(np.stack(again.seen), seen)  # seeded by the episode
+    for bad in ([0.0, -1.0], [[0.1]], [np.nan, 0.0]):
+        with pytest.raises(ValueError, match="std="):
+            ev.StateNoiseController(inner, bad)
+    with pytest.raises(ValueError, match="one standard deviation per state variable"):
+        ev.run_episode(ev.StateNoiseController(inner, [0.1]), env, np.array([0.2, 0.0]), 2)
+    env.close()
+
+
 def test_a_protocol_can_put_its_goal_on_a_position():
     p = ev.Protocol("car", "MountainCarContinuous-v0", (-0.6, 0.0), (-0.4, 0.0), 10, 0.05,
                     goal_index=0)  # fmt: skip

@@ -333,6 +333,8 @@ def test_frame_ae_bad_arguments():
     for bad in (-1.0, float("inf"), True, "1"):
         with pytest.raises(ValueError, match="recon_focus="):
             FrameAE((2, 8, 8), 1, recon_focus=bad)
+        with pytest.raises(ValueError, match="task_weight="):
+            FrameAE((2, 8, 8), 1, task_weight=bad)
 
 
 def test_frame_ae_recon_focus_weights_pixels_by_their_error(pixel_data, tmp_path):
@@ -351,6 +353,39 @@ def test_frame_ae_recon_focus_weights_pixels_by_their_error(pixel_data, tmp_path
     loaded = WorldModel.load(focused.save(tmp_path / "focus"))
     assert loaded.recon_focus == 2.0
     torch.testing.assert_close(loaded.loss(batch)[0], loss_focused.detach())
+
+
+def test_frame_ae_task_weight_makes_the_code_predict_reward_and_termination(pixel_data, tmp_path):
+    env, ds = pixel_data
+    keys = ("obs", "next_obs", "action", "reward", "terminated")
+    batch = {k: torch.as_tensor(getattr(ds, k)[:16]) for k in keys}
+    batch["terminated"] = torch.arange(16) % 4 == 0  # the pendulum never ends: give it endings
+    plain = FrameAE.for_env(env, hidden=32, dynamics_kwargs={"hidden": 16})
+    torch.manual_seed(0)
+    tasked = FrameAE.for_env(env, hidden=32, dynamics_kwargs={"hidden": 16}, task_weight=5.0)
+    tasked.load_state_dict(plain.state_dict(), strict=False)  # the same encoder and decoder
+    tasked.prepare({k: torch.as_tensor(getattr(ds, k)) for k in keys})
+    r = torch.as_tensor(ds.reward).float()
+    torch.testing.assert_close(tasked.reward_stats, torch.stack([r.mean(), r.std()]))
+    assert "task_weight" not in plain.config() and tasked.config()["task_weight"] == 5.0
+    plain.mean_frame.copy_(tasked.mean_frame)
+    (loss_plain, _), (loss, info) = plain.loss(batch), tasked.loss(batch)
+    assert info["train/task"] > 0
+    torch.testing.assert_close(loss, loss_plain + 5.0 * info["train/task"], rtol=1e-5, atol=1e-4)
+    # the task term moves the encoder (the point of it), not only its own head
+    loss.backward()
+    loss_plain.backward()
+    grads = [
+        (p.grad, q.grad) for p, q in zip(tasked.encoder.parameters(), plain.encoder.parameters())
+    ]
+    assert any(not torch.allclose(g, h) for g, h in grads)
+    loaded = WorldModel.load(tasked.save(tmp_path / "task"))
+    assert loaded.task_weight == 5.0
+    torch.testing.assert_close(loaded.loss(batch)[0], loss.detach())
+    # a constant reward (the cart-pole's) is standardised by 1, not by a zero spread
+    tasked.prepare({**{k: torch.as_tensor(getattr(ds, k)) for k in keys},
+                    "reward": torch.ones(len(ds.obs))})  # fmt: skip
+    torch.testing.assert_close(tasked.reward_stats, torch.tensor([1.0, 1.0]))
 
 
 # -- probes ---------------------------------------------------------------------------------------

@@ -9,7 +9,9 @@ Everything that is scored is one:
 - :func:`oracle_controller` — the planner on :class:`~ccmbrl.oracle.StateOracle`, whose latent is
   the true state (the one place the oracle's controller is built);
 - :class:`PolicyController` — anything with SB3's ``predict`` (``MPCPolicy``, ``MPCAgent``, PPO);
-- :class:`ZeroController` / :class:`RandomController` — the baselines.
+- :class:`ZeroController` / :class:`RandomController` — the baselines;
+- :class:`StateNoiseController` — a state controller that sees the true state through noise:
+  how precise must a learned code be for control to work?
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ __all__ = [
     "LatentMPC",
     "PolicyController",
     "RandomController",
+    "StateNoiseController",
     "ZeroController",
     "encoder_latent_fn",
     "goal_latent",
@@ -319,6 +322,57 @@ class RandomController:
         :return: env action
         """
         return np.asarray(self._space.sample())
+
+
+class StateNoiseController:
+    """Another controller acting on a noisy copy of the true state: ``info["state"] + ε``, with
+    ``ε ~ N(0, diag(std²))`` drawn afresh at every step (seeded per episode).
+
+    Why: a pixel code reads each state variable only up to an error (its probe R² < 1). Planning
+    on the true dynamics from states with an error of that size bounds what any model with that
+    code can do, which separates "the code is not precise enough" from "the learned dynamics or
+    the planner fail". An error of a probe with R² ``ρ`` on a variable of spread ``σ`` is
+    ``std = σ √(1 − ρ)``.
+
+    :param controller: a controller that reads ``info["state"]`` (e.g. :func:`oracle_controller`)
+    :param std: the noise's standard deviation per state variable ``(d,)`` (0 where exact)
+    :param seed: seed used when :meth:`reset` gets none
+    """
+
+    def __init__(self, controller: Any, std: Any, seed: int = 0) -> None:
+        std = np.asarray(std, dtype=np.float64)
+        if std.ndim != 1 or not np.all(np.isfinite(std)) or np.any(std < 0):
+            raise ValueError(
+                f"std={std.tolist()!r} must be one finite number >= 0 per state variable "
+                "(e.g. [0, 0, 0.05, 0.3] for a cart-pole's θ and θ̇ only)"
+            )
+        self.controller, self.std, self.seed = controller, std, int(seed)
+        self.reset()
+
+    def reset(self, seed: int | None = None) -> None:
+        """Reseed the noise and reset the inner controller.
+
+        :param seed: the episode's seed (default :attr:`seed`)
+        """
+        seed = self.seed if seed is None else int(seed)
+        self._rng = np.random.default_rng(seed)
+        self.controller.reset(seed)
+
+    def act(self, obs: Any, info: dict) -> Any:
+        """The inner controller's action for the noisy state.
+
+        :param obs: the env's observation (passed on)
+        :param info: the env's info; the inner controller gets a copy with the noisy state
+        :return: env action
+        """
+        state = np.asarray(info["state"], dtype=np.float64)
+        if state.shape != self.std.shape:
+            raise ValueError(
+                f"the state has shape {state.shape} but std has {self.std.shape}: give one "
+                "standard deviation per state variable"
+            )
+        noisy = state + self.std * self._rng.standard_normal(state.shape)
+        return self.controller.act(obs, {**info, "state": noisy})
 
 
 def oracle_controller(

@@ -97,6 +97,12 @@ class FrameAE(WorldModel):
         per frame (the mountain cars' pixel envs stack 5 frames), at the price of a velocity
         that lags by ``(velocity_frames − 2) / 2`` frames; every frame of the window is
         reconstructed
+    :param task_weight: ``λ`` of a task term in the autoencoder's loss: a small head on
+        ``(z_t, a_t, z_{t+1})`` must predict the transition's reward (squared error on the
+        data's standardised reward) and termination (cross-entropy), and its gradient reaches
+        the encoder, so the code must keep what the reward and the episode's end depend on
+        (the TD-MPC lead; the inner dynamics still fit their own heads on the frozen codes).
+        0 (default): reconstruction alone
     """
 
     #: The recipe of :func:`ccmbrl.recipes.train_model`: 15 epochs of the autoencoder, then 60
@@ -140,8 +146,18 @@ class FrameAE(WorldModel):
         configuration: Sequence[str] | None = None,
         recon_focus: float = 0.0,
         velocity_frames: int | None = None,
+        task_weight: float = 0.0,
     ) -> None:
         obs_shape = tuple(int(s) for s in obs_shape)
+        if (
+            isinstance(task_weight, bool)
+            or not isinstance(task_weight, (int, float))
+            or not 0.0 <= float(task_weight) < float("inf")
+        ):
+            raise ValueError(
+                f"task_weight={task_weight!r} must be a finite number >= 0 (0: reconstruction "
+                "alone; e.g. 100 makes the code predict the reward and termination)"
+            )
         if (
             isinstance(recon_focus, bool)
             or not isinstance(recon_focus, (int, float))
@@ -225,6 +241,11 @@ class FrameAE(WorldModel):
         self.velocity_code = velocity_code
         self.decoder = mlp([k, self.hidden, self.hidden, pixels.pixels], "relu")
         self.dynamics = MLP((n,), action_dim, **self.dynamics_kwargs)
+        self.task_weight = float(task_weight)
+        if self.task_weight:
+            # outputs: the standardised reward and the termination logit
+            self.task_head = mlp([2 * n + action_dim, 64, 64, 2], "relu")
+            self.register_buffer("reward_stats", torch.tensor([0.0, 1.0]))  # mean, scale
         self.register_load_state_dict_pre_hook(_drop_saved_blur_taps)
 
     @property
@@ -308,6 +329,7 @@ class FrameAE(WorldModel):
             "keypoint_temperature": self.keypoint_temperature,
             **({"configuration": list(self.configuration)} if self.configuration else {}),
             **({"recon_focus": self.recon_focus} if self.recon_focus else {}),
+            **({"task_weight": self.task_weight} if self.task_weight else {}),
             "velocity_frames": self.velocity_frames,
         }
 
@@ -464,13 +486,19 @@ class FrameAE(WorldModel):
         return {key: torch.cat([c[key] for c in chunks]) for key in chunks[0]}
 
     def prepare(self, data: Mapping[str, torch.Tensor]) -> None:
-        """Set the mean frame from (a subsample of) the data.
+        """Set the mean frame from (a subsample of) the data, and with ``task_weight`` the
+        reward's mean and scale.
 
         :param data: the dataset's tensors
         """
         n = len(data["obs"])
         rows = torch.linspace(0, n - 1, min(n, 4096)).long()
         self.mean_frame.copy_(self.pixels(data["obs"][rows][:, -1].to(self.device)).mean(0))
+        if self.task_weight and data.get("reward") is not None:
+            r = data["reward"].float()
+            std = r.std() if len(r) > 1 else r.new_ones(())
+            # a constant reward (the cart-pole's 1 per step) leaves nothing to predict
+            self.reward_stats.copy_(torch.stack([r.mean(), torch.where(std > 1e-6, std, 1.0)]))
 
     def loss(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, Any]]:
         """Bernoulli cross-entropy of the frames of the velocity window and the next frame
@@ -479,7 +507,10 @@ class FrameAE(WorldModel):
         :func:`ccmbrl.recipes.fit_dynamics`, which :func:`~ccmbrl.recipes.train_model` runs
         next).
 
-        :param batch: ``obs``, ``action``, ``next_obs``
+        With ``task_weight`` the loss adds ``λ`` times the task head's error on the batch's
+        ``reward`` and ``terminated`` (those present).
+
+        :param batch: ``obs``, ``action``, ``next_obs`` (and ``reward``, ``terminated``)
         :return: ``(loss, info)``
         """
         window = self.velocity_frames
@@ -497,7 +528,21 @@ class FrameAE(WorldModel):
             bce = bce * (w / w.mean(-1, keepdim=True))
         recon = bce.flatten(1).sum(1).mean() / (window + 1)
         z = self.window_latent(e[:, :window])
-        return recon, {"train/reconstruction": recon.item(), "_z": z}
+        info = {"train/reconstruction": recon.item(), "_z": z}
+        if not self.task_weight:
+            return recon, info
+        a = batch["action"].to(self.device)
+        out = self.task_head(torch.cat([z, a, self.window_latent(e[:, 1:])], -1))
+        task = out.new_zeros(())
+        if batch.get("reward") is not None:
+            mean, scale = self.reward_stats
+            target = (batch["reward"].to(self.device).float() - mean) / scale
+            task = task + nn.functional.mse_loss(out[:, 0], target)
+        if batch.get("terminated") is not None:
+            done = batch["terminated"].to(self.device).float()
+            task = task + nn.functional.binary_cross_entropy_with_logits(out[:, 1], done)
+        info["train/task"] = task.item()
+        return recon + self.task_weight * task, info
 
 
 def frame_layout(configuration: Sequence[str]) -> dict[str, Any]:
