@@ -12,6 +12,9 @@ the paired analysis against β = 0 of the same seed (:func:`ccmbrl.report.paired
 ``--protocol pendulum-upright`` scores them on balancing from nudged starts instead, where the
 local model near the goal decides.
 
+``--planner`` may be given more than once (e.g. ``--planner ilqr --planner icem``): each is
+scored and printed in turn, and ``--figure`` draws one panel per planner.
+
 Several processes may share the work (``--seeds 0-4`` and ``--seeds 5-9``); a last call over all
 seeds then only reads the cache.
 """
@@ -38,7 +41,7 @@ def seed_range(text: str) -> list[int]:
 
 p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 p.add_argument("sweep", help="a finished sweep folder")
-p.add_argument("--planner", default="ilqr")
+p.add_argument("--planner", action="append", help="planner name, repeatable (default: ilqr)")
 p.add_argument("--planner-kwargs", type=json.loads, default={}, help="JSON object")
 p.add_argument("--protocol", help="another evaluation protocol (e.g. pendulum-upright)")
 p.add_argument("--betas", default=None, help="comma-separated (default: every finished β)")
@@ -47,22 +50,25 @@ p.add_argument("--figure", help="PNG of the paired time-in-goal differences")
 args = p.parse_args()
 torch.set_num_threads(1)
 
-rows = rescore(
-    args.sweep,
-    betas=None if args.betas is None else parse_betas(args.betas),
-    seeds=None if args.seeds is None else seed_range(args.seeds),
-    planner=args.planner,
-    planner_kwargs=args.planner_kwargs,
-    **({} if args.protocol is None else {"eval_protocol": args.protocol}),
-)
-print(f"{len(rows)} models scored with {args.planner} {args.planner_kwargs}")
-for r in rows:
-    print(f"  β {r['beta']:g} seed {r['seed']}: time in goal {r['time_in_goal']:.3f}, "
-          f"return {r['return']:.1f} ({r['eval_s']:.0f} s)")  # fmt: skip
 panels = {}
-for metric in ("time_in_goal", "return"):
-    panels[metric] = paired_summary(rows, metric)
-    print(f"\n{metric}, paired against β = 0:\n")
-    print(paired_table(panels[metric], metric))
+for planner in args.planner or ["ilqr"]:
+    rows = rescore(
+        args.sweep,
+        betas=None if args.betas is None else parse_betas(args.betas),
+        seeds=None if args.seeds is None else seed_range(args.seeds),
+        planner=planner,
+        planner_kwargs=args.planner_kwargs,
+        **({} if args.protocol is None else {"eval_protocol": args.protocol}),
+    )
+    print(f"{len(rows)} models scored with {planner} {args.planner_kwargs}")
+    for r in rows:
+        print(f"  β {r['beta']:g} seed {r['seed']}: time in goal {r['time_in_goal']:.3f}, "
+              f"return {r['return']:.1f} ({r['eval_s']:.0f} s)")  # fmt: skip
+    for metric in ("time_in_goal", "return"):
+        summary = paired_summary(rows, metric)
+        if metric == "time_in_goal":
+            panels[planner] = summary
+        print(f"\n{planner}, {metric}, paired against β = 0:\n")
+        print(paired_table(summary, metric))
 if args.figure:
-    print(plot_paired({f"{args.planner}": panels["time_in_goal"]}, args.figure))
+    print(plot_paired(panels, args.figure))
