@@ -149,24 +149,10 @@ class FrameAE(WorldModel):
         task_weight: float = 0.0,
     ) -> None:
         obs_shape = tuple(int(s) for s in obs_shape)
-        if (
-            isinstance(task_weight, bool)
-            or not isinstance(task_weight, (int, float))
-            or not 0.0 <= float(task_weight) < float("inf")
-        ):
-            raise ValueError(
-                f"task_weight={task_weight!r} must be a finite number >= 0 (0: reconstruction "
-                "alone; e.g. 100 makes the code predict the reward and termination)"
-            )
-        if (
-            isinstance(recon_focus, bool)
-            or not isinstance(recon_focus, (int, float))
-            or not 0.0 <= float(recon_focus) < float("inf")
-        ):
-            raise ValueError(
-                f"recon_focus={recon_focus!r} must be a finite number >= 0 (0: the plain "
-                "reconstruction loss; e.g. 1 weights each pixel by its error)"
-            )
+        _check_weight(task_weight, "task_weight", "reconstruction alone; e.g. 10 makes the code "
+                      "predict the reward and termination")  # fmt: skip
+        _check_weight(recon_focus, "recon_focus", "the plain reconstruction loss; e.g. 1 weights "
+                      "each pixel by its error")  # fmt: skip
         if len(obs_shape) != 3 or obs_shape[0] < 2:
             raise ValueError(
                 f"obs_shape={obs_shape} must be (frames >= 2, H, W): FrameAE reads the velocity "
@@ -543,6 +529,16 @@ class FrameAE(WorldModel):
             task = task + nn.functional.binary_cross_entropy_with_logits(out[:, 1], done)
         info["train/task"] = task.item()
         return recon + self.task_weight * task, info
+
+
+def _check_weight(value: Any, name: str, zero: str) -> None:
+    """Refuse a loss weight that is not a finite number >= 0 (``zero``: what 0 means)."""
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or not 0.0 <= float(value) < float("inf")
+    ):
+        raise ValueError(f"{name}={value!r} must be a finite number >= 0 (0: {zero})")
 
 
 def frame_layout(configuration: Sequence[str]) -> dict[str, Any]:
