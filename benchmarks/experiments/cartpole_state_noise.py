@@ -4,8 +4,9 @@ A pixel code reads each state variable only up to an error: its held-out probe R
 (docs/why-control.md §8: the best pooled codes read sin θ at 0.72 and θ̇ at 0.66). Planning on the
 *true* dynamics and reward from the true state plus independent Gaussian noise of that size,
 ``σ √(1 − ρ)`` per variable (``σ``: the variable's spread in the held-out data of the env's
-sampler, the probe's denominator), bounds what any model with such a code can do
-(:class:`ccmbrl.evaluation.StateNoiseController`). One row per R² level, applied to the
+sampler, the probe's denominator), says how well a code whose error were such noise could
+control (:class:`ccmbrl.evaluation.StateNoiseController`; measured: zero-mean noise averages out,
+so this is no bound for a code whose error is a fixed function of the state). One row per R² level, applied to the
 variables ``--dims`` names (default: the pole's θ and θ̇; the cart's x and ẋ stay exact, as the
 pixel codes read them at 0.9–1.0).
 

@@ -329,10 +329,11 @@ class StateNoiseController:
     ``ε ~ N(0, diag(std²))`` drawn afresh at every step (seeded per episode).
 
     Why: a pixel code reads each state variable only up to an error (its probe R² < 1). Planning
-    on the true dynamics from states with an error of that size bounds what any model with that
-    code can do, which separates "the code is not precise enough" from "the learned dynamics or
-    the planner fail". An error of a probe with R² ``ρ`` on a variable of spread ``σ`` is
-    ``std = σ √(1 − ρ)``.
+    on the true dynamics from states with an error of that size says how well a code whose error
+    were zero-mean noise of that size could control, which separates "too imprecise" from other
+    failures. It is not a bound for a code whose error is a fixed function of the state
+    (docs/why-control.md §8: white noise averages out in the closed loop). An error of a probe
+    with R² ``ρ`` on a variable of spread ``σ`` is ``std = σ √(1 − ρ)``.
 
     :param controller: a controller that reads ``info["state"]`` (e.g. :func:`oracle_controller`)
     :param std: the noise's standard deviation per state variable ``(d,)`` (0 where exact)
