@@ -31,7 +31,7 @@ from ccmbrl._atomic import atomic_open, atomic_path
 from ccmbrl._compare_agents import _make_agent  # the contenders (tests build one directly)
 from ccmbrl.envs import base_env_id, find_pixel_wrapper
 
-__all__ = ["ALGOS", "ComparisonResult", "compare", "default_algos", "plot_runs"]
+__all__ = ["ALGOS", "ComparisonResult", "compare", "default_algos", "plot_runs", "read_curves"]
 
 #: Every name ``compare`` accepts. ``*-state`` agents see the base env's true state (MlpPolicy).
 ALGOS = ("MPC", "PPO", "SAC", "DQN", "PPO-state", "SAC-state", "DQN-state")
@@ -267,6 +267,9 @@ def compare(
     return result
 
 
+_X_AXES = ("steps", "seconds")
+
+
 def plot_runs(
     tensorboard_log: str | os.PathLike,
     path: str | os.PathLike,
@@ -274,6 +277,7 @@ def plot_runs(
     tag: str = "rollout/ep_rew_mean",
     runs: Sequence[str] | None = None,
     title: str | None = None,
+    x: str | Sequence[str] = "steps",
 ) -> list[str]:
     """Overlay one scalar of several TensorBoard runs (read with tensorboard's EventAccumulator).
 
@@ -282,12 +286,54 @@ def plot_runs(
     :param tag: the scalar to draw
     :param runs: run folder names (default: every folder under the root that logged ``tag``)
     :param title: figure title (default: the tag)
+    :param x: the horizontal axis, ``"steps"`` (env steps) or ``"seconds"`` (wall time since the
+        run's event file was opened, i.e. since ``learn`` set up its logger), or both, e.g.
+        ``("steps", "seconds")`` for one panel each
     :return: the run names drawn
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    axes_x = (x,) if isinstance(x, str) else tuple(x)
+    if not axes_x or any(a not in _X_AXES for a in axes_x):
+        raise ValueError(f"x={x!r} must be 'steps', 'seconds' or a sequence of them")
+    curves = read_curves(tensorboard_log, tag=tag, runs=runs)
+    fig, axs = plt.subplots(1, len(axes_x), figsize=(7 * len(axes_x), 4), squeeze=False)
+    for name, curve in curves.items():
+        for ax, axis in zip(axs[0], axes_x):
+            ax.plot(curve[axis], curve["values"], marker=".", label=name)
+    for ax, axis in zip(axs[0], axes_x):
+        ax.set_xlabel("env steps" if axis == "steps" else "wall time (s)")
+        ax.set_ylabel(tag)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(title or tag)
+    fig.tight_layout()
+    out = os.fspath(path)
+    try:
+        with atomic_path(out, suffix=os.path.splitext(out)[1]) as tmp:
+            fig.savefig(tmp, dpi=120)
+    finally:
+        plt.close(fig)
+    return list(curves)
+
+
+def read_curves(
+    tensorboard_log: str | os.PathLike,
+    *,
+    tag: str = "rollout/ep_rew_mean",
+    runs: Sequence[str] | None = None,
+) -> dict[str, dict[str, np.ndarray]]:
+    """One scalar of several TensorBoard runs, against env steps and against wall time.
+
+    :param tensorboard_log: the log root holding the run folders
+    :param tag: the scalar to read
+    :param runs: run folder names (default: every folder under the root that logged ``tag``)
+    :return: ``{run name: {"steps", "seconds", "values"}}``, arrays in logging order; seconds
+        count from the run's first event, which SB3's logger writes when ``learn`` opens it
+    """
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     root = os.fspath(tensorboard_log)
@@ -300,31 +346,21 @@ def plot_runs(
         if runs is not None
         else sorted(d for d in os.listdir(root) if os.path.isdir(os.path.join(root, d)))
     )
-    fig, ax = plt.subplots(figsize=(7, 4))
-    drawn = []
+    curves = {}
     for name in names:
         acc = EventAccumulator(os.path.join(root, name), size_guidance={"scalars": 0})
         acc.Reload()
         if tag not in acc.Tags().get("scalars", []):
             continue
         events = acc.Scalars(tag)
-        ax.plot([e.step for e in events], [e.value for e in events], marker=".", label=name)
-        drawn.append(name)
-    if not drawn:
-        plt.close(fig)
+        start = acc.FirstEventTimestamp()
+        curves[name] = {
+            "steps": np.array([e.step for e in events], dtype=np.int64),
+            "seconds": np.array([e.wall_time - start for e in events], dtype=np.float64),
+            "values": np.array([e.value for e in events], dtype=np.float64),
+        }
+    if not curves:
         raise ValueError(
             f"no run under {root!r} logged {tag!r}: train agents with tensorboard_log={root!r}"
         )
-    ax.set_xlabel("env steps")
-    ax.set_ylabel(tag)
-    ax.set_title(title or tag)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    out = os.fspath(path)
-    try:
-        with atomic_path(out, suffix=os.path.splitext(out)[1]) as tmp:
-            fig.savefig(tmp, dpi=120)
-    finally:
-        plt.close(fig)
-    return drawn
+    return curves

@@ -41,11 +41,18 @@ def main() -> None:
     parser.add_argument("--planner-samples", type=int, default=None, help="MPC's CEM samples")
     parser.add_argument("--planner-iterations", type=int, default=None, help="MPC's CEM iterations")
     parser.add_argument(
+        "--mpc-kwargs", type=json.loads, default=None, help="e.g. '{\"refit_growth\": 1.5}'"
+    )
+    parser.add_argument(
         "--sb3-kwargs", type=json.loads, default=None, help='e.g. \'{"SAC": {"batch_size": 64}}\''
     )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest here)")
     parser.add_argument("--json", default=None, help="also write the table as JSON to this file")
-    parser.add_argument("--figure", default=None, help="draw the ep_rew_mean curves to this image")
+    parser.add_argument(
+        "--figure",
+        default=None,
+        help="draw the ep_rew_mean curves (against steps and seconds) to this image",
+    )
     parser.add_argument("--progress-bar", action="store_true")
     args = parser.parse_args()
 
@@ -70,7 +77,11 @@ def main() -> None:
         tensorboard_log=args.log,
         seed=args.seed,
         n_eval_episodes=args.eval_episodes,
-        mpc_kwargs={"planner_kwargs": planner_kwargs} if planner_kwargs else None,
+        mpc_kwargs={
+            **(args.mpc_kwargs or {}),
+            **({"planner_kwargs": planner_kwargs} if planner_kwargs else {}),
+        }
+        or None,
         sb3_kwargs=args.sb3_kwargs,
         progress_bar=args.progress_bar,
     )
@@ -82,6 +93,7 @@ def main() -> None:
             args.log,
             args.figure,
             runs=runs,
+            x=("steps", "seconds"),
             title=f"{args.env}: rollout/ep_rew_mean (TensorBoard event files)",
         )
 

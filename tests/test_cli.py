@@ -338,3 +338,33 @@ def test_run_refuses_a_spec_with_an_unknown_key(capsys, tmp_path):
     code, _, err = run(capsys, "run", str(path))
     assert code == 2 and "unknown key 'epoch' in spec.model" in err and "'epochs'" in err
     assert not (tmp_path / "spec.result.json").exists()
+
+
+def test_compare_writes_table_runs_and_curves(capsys, tmp_path):
+    """``ccmbrl compare`` passes per-agent budgets, MPC and env arguments, and draws curves.png."""
+    planner = json.dumps({"num_samples": 16, "num_elites": 4, "iterations": 1})
+    code, out, err = run(
+        capsys, "compare", "--env", "Pendulum-v1", "--env-kwarg", "max_episode_steps=16",
+        "--algos", "MPC,PPO", "--timesteps", "48", "--algo-timesteps", "MPC=32",
+        "--mpc-kwarg", "horizon=3", "--mpc-kwarg", f"planner_kwargs={planner}",
+        "--mpc-kwarg", "n_epochs=1", "--episodes", "2", "--out", str(tmp_path / "c"), "-q",
+    )  # fmt: skip
+    assert code == 0, err
+    saved = json.loads((tmp_path / "c" / "compare.json").read_text())
+    assert [(r["algo"], r["timesteps"]) for r in saved["rows"]] == [("MPC", 32), ("PPO", 48)]
+    assert (tmp_path / "c" / "curves.png").stat().st_size > 1000
+    assert "curves.png" in out
+
+
+@pytest.mark.parametrize(
+    "flag, item, message",
+    [
+        ("--algo-timesteps", "MPC:32", "is not ALGO=STEPS: write e.g. MPC=5000"),
+        ("--mpc-kwarg", "refit_growth", "is not KEY=VALUE: write e.g. --mpc-kwarg refit_growth"),
+    ],
+)
+def test_compare_bad_flags(capsys, tmp_path, flag, item, message):
+    code, _, err = run(capsys, "compare", "--env", "Pendulum-v1", flag, item,
+                       "--out", str(tmp_path / "c"))  # fmt: skip
+    assert code == 2 and message in err
+    assert not (tmp_path / "c" / "compare.json").exists()

@@ -8,7 +8,14 @@ import os
 import numpy as np
 import pytest
 
-from ccmbrl.compare import ALGOS, ComparisonResult, compare, default_algos, plot_runs
+from ccmbrl.compare import (
+    ALGOS,
+    ComparisonResult,
+    compare,
+    default_algos,
+    plot_runs,
+    read_curves,
+)
 
 PENDULUM = "ccmbrl/PixelPendulum-v1"
 TINY_MPC = dict(
@@ -108,6 +115,34 @@ def test_default_algos() -> None:
     assert set(default_algos(PENDULUM)) <= set(ALGOS)
     assert default_algos("Pendulum-v1") == ("MPC", "PPO", "SAC")
     assert default_algos("CartPole-v1") == ("MPC", "PPO", "DQN")
+
+
+def test_read_curves_steps_and_seconds(tmp_path) -> None:
+    """Wall time counts from the run's first event (the logger opening), steps are as logged."""
+    import time
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    root = tmp_path / "runs"
+    writer = SummaryWriter(str(root / "A_1"))  # writes its first event now
+    t0 = time.time()
+    for i, (step, value) in enumerate([(100, -900.0), (200, -500.0), (300, -150.0)]):
+        writer.add_scalar("rollout/ep_rew_mean", value, step, walltime=t0 + 10.0 * (i + 1))
+    writer.add_scalar("other/tag", 1.0, 1)
+    writer.close()
+    SummaryWriter(str(root / "B_1")).close()  # a run that never logged the tag is skipped
+    curves = read_curves(root)
+    assert list(curves) == ["A_1"]
+    np.testing.assert_array_equal(curves["A_1"]["steps"], [100, 200, 300])
+    np.testing.assert_array_equal(curves["A_1"]["values"], [-900.0, -500.0, -150.0])
+    np.testing.assert_allclose(curves["A_1"]["seconds"], [10.0, 20.0, 30.0], atol=1.0)
+    assert plot_runs(root, tmp_path / "both.png", x=("steps", "seconds")) == ["A_1"]
+    assert (tmp_path / "both.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="x='minutes' must be 'steps', 'seconds'"):
+        plot_runs(root, tmp_path / "x.png", x="minutes")
+    with pytest.raises(ValueError, match="no run under .* logged 'nope'"):
+        read_curves(root, tag="nope")
+    assert not (tmp_path / "x.png").exists()
 
 
 def test_compare_bad_input(tmp_path) -> None:

@@ -96,8 +96,27 @@ def load_model_arg(path: str, flag: str) -> Any:
         raise CLIError(f"{flag} {path!r}: {err}") from None
 
 
-def parse_env_kwargs(items: Sequence[str] | None, env_id: str) -> dict[str, Any]:
+def parse_kwargs(items: Sequence[str], example: str = "--env-kwarg dt=0.1") -> dict[str, Any]:
     """``["dt=0.1", ...]`` → ``{"dt": 0.1}`` (values parsed as JSON, else kept as strings).
+
+    :param items: ``KEY=VALUE`` strings
+    :param example: the flag and a value, for the error message
+    :return: keyword arguments
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.isidentifier():
+            raise CLIError(f"{item!r} is not KEY=VALUE: write e.g. {example}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def parse_env_kwargs(items: Sequence[str] | None, env_id: str) -> dict[str, Any]:
+    """``--env-kwarg`` items as ``gym.make`` arguments (see :func:`parse_kwargs`).
 
     Without items, the env's sweep preset settings (empty when it has none).
 
@@ -110,16 +129,7 @@ def parse_env_kwargs(items: Sequence[str] | None, env_id: str) -> dict[str, Any]
     if items is None:
         preset = PRESETS.get(env_id)
         return dict(preset.env_kwargs) if preset else {}
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key.isidentifier():
-            raise CLIError(f"{item!r} is not KEY=VALUE: write e.g. --env-kwarg dt=0.1")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
+    return parse_kwargs(items)
 
 
 def _betas(text: str) -> list[float]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +19,7 @@ from ccmbrl.cli.args import (
     check_positive,
     load_model_arg,
     parse_env_kwargs,
+    parse_kwargs,
 )
 
 DEMO_ENV = "ccmbrl/PixelPendulum-v1"
@@ -312,10 +314,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         base = make_config(env_id, preset=preset)
         # on top of the preset's model and loss arguments, not instead of them
         if args.model_kwarg:
-            given = parse_env_kwargs(args.model_kwarg, env_id)
+            given = parse_kwargs(args.model_kwarg, "--model-kwarg architecture=generic")
             overrides["model_kwargs"] = {**base.model_kwargs, **given}
         if args.loss_kwarg:
-            given = parse_env_kwargs(args.loss_kwarg, env_id)
+            given = parse_kwargs(args.loss_kwarg, "--loss-kwarg criterion=log_min_eig")
             overrides["loss_kwargs"] = {**base.loss_kwargs, **given}
         cfg = make_config(env_id, quick=args.quick, preset=preset, **overrides)
     except ValueError as err:
@@ -334,22 +336,47 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    """``ccmbrl compare``: MPC agent vs SB3 model-free agents (:func:`ccmbrl.compare.compare`)."""
-    from ccmbrl.compare import compare
+    """``ccmbrl compare``: MPC agent vs SB3 model-free agents (:func:`ccmbrl.compare.compare`);
+    writes ``compare.json``, the TensorBoard runs and ``curves.png`` (return against env steps and
+    against wall time)."""
+    from ccmbrl.compare import compare, plot_runs
 
     env_id = check_env_id(args.env)
     out = check_out_dir(args.out)
     algos = [a.strip() for a in args.algos.split(",") if a.strip()] if args.algos else None
-    result = compare(
-        env_id,
-        args.timesteps,
-        algos=algos,
-        tensorboard_log=str(out / "runs"),
-        seed=args.seed,
-        n_eval_episodes=args.episodes,
-        progress_bar=not args.quiet,
-        print_table=True,
+    algo_timesteps = {}
+    for item in args.algo_timesteps or ():
+        name, sep, steps = item.partition("=")
+        if not sep or not steps.isdigit():
+            raise CLIError(f"--algo-timesteps {item!r} is not ALGO=STEPS: write e.g. MPC=5000")
+        algo_timesteps[name] = int(steps)
+    # only what the user passed: compare() makes the env with its own defaults otherwise
+    env_kwargs = parse_env_kwargs(args.env_kwarg, env_id) if args.env_kwarg else None
+    mpc_kwargs = (
+        parse_kwargs(args.mpc_kwarg, "--mpc-kwarg refit_growth=1.5") if args.mpc_kwarg else None
     )
+    try:
+        result = compare(
+            env_id,
+            args.timesteps,
+            algos=algos,
+            algo_timesteps=algo_timesteps or None,
+            tensorboard_log=str(out / "runs"),
+            seed=args.seed,
+            n_eval_episodes=args.episodes,
+            mpc_kwargs=mpc_kwargs,
+            env_kwargs=env_kwargs,
+            progress_bar=not args.quiet,
+            print_table=True,
+        )
+    except ValueError as err:
+        raise CLIError(str(err)) from None
     result.save(out / "compare.json")
-    print(f"\nwritten: {out / 'compare.json'}; TensorBoard: tensorboard --logdir {out / 'runs'}")
+    runs = [os.path.basename(r["run_dir"].rstrip("/")) for r in result.rows]
+    plot_runs(out / "runs", out / "curves.png", runs=runs, x=("steps", "seconds"),
+              title=f"{env_id}: rollout/ep_rew_mean")  # fmt: skip
+    print(
+        f"\nwritten: {out / 'compare.json'}, {out / 'curves.png'}; "
+        f"TensorBoard: tensorboard --logdir {out / 'runs'}"
+    )
     return 0

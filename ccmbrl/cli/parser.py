@@ -167,13 +167,17 @@ def build_parser() -> argparse.ArgumentParser:
         )
         return sp
 
-    def env_args(sp: argparse.ArgumentParser, required: bool = True) -> None:
+    def env_args(
+        sp: argparse.ArgumentParser,
+        required: bool = True,
+        default: str = "the sweep preset, e.g. dt=0.1",
+    ) -> None:
         sp.add_argument("--env", required=required, default=DEMO_ENV, help="pixel env id")
         sp.add_argument(
             "--env-kwarg",
             action="append",
             metavar="KEY=VALUE",
-            help="gym.make argument, repeatable (default: the sweep preset, e.g. dt=0.1)",
+            help=f"gym.make argument, repeatable (default: {default})",
         )
 
     sp = add(
@@ -333,9 +337,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
     sp = add("compare", cmd_compare, "MPC agent vs Stable-Baselines3 agents on one env")
-    env_args(sp, required=False)
+    env_args(sp, required=False, default="the env's own")
     sp.add_argument("--algos", help="comma-separated, e.g. MPC,PPO,SAC (default: per env)")
     sp.add_argument("--timesteps", type=int, default=20_000, help="env steps per agent")
+    sp.add_argument(
+        "--algo-timesteps",
+        action="append",
+        metavar="ALGO=STEPS",
+        help="one agent's budget instead of --timesteps, repeatable (e.g. MPC=5000)",
+    )
+    sp.add_argument(
+        "--mpc-kwarg",
+        action="append",
+        metavar="KEY=VALUE",
+        help="MPCAgent argument, repeatable, values parsed as JSON (e.g. refit_growth=1.5)",
+    )
     sp.add_argument("--episodes", type=int, default=5, help="evaluation episodes per agent")
     sp.add_argument("--seed", type=int, default=0, help="seed of every agent and evaluation")
     sp.add_argument("--out", default="compare_out", help="output folder")
