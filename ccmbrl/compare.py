@@ -31,7 +31,15 @@ from ccmbrl._atomic import atomic_open, atomic_path
 from ccmbrl._compare_agents import _make_agent  # the contenders (tests build one directly)
 from ccmbrl.envs import base_env_id, find_pixel_wrapper
 
-__all__ = ["ALGOS", "ComparisonResult", "compare", "default_algos", "plot_runs", "read_curves"]
+__all__ = [
+    "ALGOS",
+    "ComparisonResult",
+    "compare",
+    "default_algos",
+    "parse_algo_timesteps",
+    "plot_runs",
+    "read_curves",
+]
 
 #: Every name ``compare`` accepts. ``*-state`` agents see the base env's true state (MlpPolicy).
 ALGOS = ("MPC", "PPO", "SAC", "DQN", "PPO-state", "SAC-state", "DQN-state")
@@ -265,6 +273,21 @@ def compare(
     if print_table:
         print(result.to_markdown())
     return result
+
+
+def parse_algo_timesteps(items: Sequence[str]) -> dict[str, int]:
+    """``["MPC=5000", ...]`` → ``{"MPC": 5000}``, for :func:`compare`'s ``algo_timesteps``.
+
+    :param items: ``ALGO=STEPS`` strings
+    :return: the per-agent budgets
+    """
+    out = {}
+    for item in items:
+        name, sep, steps = item.partition("=")
+        if not sep or not steps.isdigit():
+            raise ValueError(f"{item!r} is not ALGO=STEPS: write e.g. MPC=5000")
+        out[name] = int(steps)
+    return out
 
 
 _X_AXES = ("steps", "seconds")

@@ -15,7 +15,7 @@ import json
 
 import torch
 
-from ccmbrl.compare import ALGOS, compare, plot_runs
+from ccmbrl.compare import ALGOS, compare, parse_algo_timesteps, plot_runs
 
 
 def main() -> None:
@@ -57,18 +57,19 @@ def main() -> None:
     args = parser.parse_args()
 
     torch.set_num_threads(args.threads)
-    algo_timesteps = {}
-    for item in args.algo_timesteps:
-        name, sep, steps = item.partition("=")
-        if not sep or not steps.isdigit():
-            parser.error(f"--algo-timesteps {item!r}: expected ALGO=STEPS, e.g. MPC=3000")
-        algo_timesteps[name] = int(steps)
+    try:
+        algo_timesteps = parse_algo_timesteps(args.algo_timesteps)
+    except ValueError as err:
+        parser.error(f"--algo-timesteps {err}")
     planner_kwargs = {}
     if args.planner_samples is not None:
         planner_kwargs["num_samples"] = args.planner_samples
         planner_kwargs["num_elites"] = max(2, args.planner_samples // 10)
     if args.planner_iterations is not None:
         planner_kwargs["iterations"] = args.planner_iterations
+    mpc_kwargs = dict(args.mpc_kwargs or {})
+    if planner_kwargs:  # on top of any planner_kwargs given in --mpc-kwargs
+        mpc_kwargs["planner_kwargs"] = {**mpc_kwargs.get("planner_kwargs", {}), **planner_kwargs}
     result = compare(
         args.env,
         args.timesteps,
@@ -77,11 +78,7 @@ def main() -> None:
         tensorboard_log=args.log,
         seed=args.seed,
         n_eval_episodes=args.eval_episodes,
-        mpc_kwargs={
-            **(args.mpc_kwargs or {}),
-            **({"planner_kwargs": planner_kwargs} if planner_kwargs else {}),
-        }
-        or None,
+        mpc_kwargs=mpc_kwargs or None,
         sb3_kwargs=args.sb3_kwargs,
         progress_bar=args.progress_bar,
     )

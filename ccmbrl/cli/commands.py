@@ -339,17 +339,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
     """``ccmbrl compare``: MPC agent vs SB3 model-free agents (:func:`ccmbrl.compare.compare`);
     writes ``compare.json``, the TensorBoard runs and ``curves.png`` (return against env steps and
     against wall time)."""
-    from ccmbrl.compare import compare, plot_runs
+    from ccmbrl.compare import compare, parse_algo_timesteps, plot_runs
 
     env_id = check_env_id(args.env)
     out = check_out_dir(args.out)
     algos = [a.strip() for a in args.algos.split(",") if a.strip()] if args.algos else None
-    algo_timesteps = {}
-    for item in args.algo_timesteps or ():
-        name, sep, steps = item.partition("=")
-        if not sep or not steps.isdigit():
-            raise CLIError(f"--algo-timesteps {item!r} is not ALGO=STEPS: write e.g. MPC=5000")
-        algo_timesteps[name] = int(steps)
+    try:
+        algo_timesteps = parse_algo_timesteps(args.algo_timesteps or ())
+    except ValueError as err:
+        raise CLIError(f"--algo-timesteps {err}") from None
     # only what the user passed: compare() makes the env with its own defaults otherwise
     env_kwargs = parse_env_kwargs(args.env_kwarg, env_id) if args.env_kwarg else None
     mpc_kwargs = (
