@@ -109,6 +109,7 @@ def run_stage(
         "seed": seed,
         "progress_bar": progress_bar,
         **(fit_kwargs if stage.fit_kwargs else {}),
+        **({"reinit": True} if stage.reinit else {}),
     }
     if stage.method is None:
         return training.fit(model, dataset, **kwargs)
@@ -144,6 +145,7 @@ def fit_dynamics(
     lr: float = 1e-3,
     plugins: Sequence[Any] = (),
     seed: int | None = None,
+    reinit: bool = False,
     **fit_kwargs: Any,
 ) -> list[dict[str, float]]:
     """Fit a decoupled model's inner latent dynamics on its frozen encoder's codes (FrameAE's
@@ -162,7 +164,11 @@ def fit_dynamics(
     :param batch_size: its batch size
     :param lr: its learning rate
     :param plugins: loss plugins for the inner fit
-    :param seed: seed of the inner fit
+    :param seed: seed of the inner fit (and of the new weights with ``reinit``)
+    :param reinit: replace the inner model by a freshly initialised one
+        (``model.new_dynamics()``, on the old one's device) before fitting, instead of
+        continuing its weights (FrameAE's refits: docs/agent.md, "Fresh latent dynamics at
+        every refit")
     :param fit_kwargs: further :func:`~ccmbrl.training.fit` arguments
     :return: the inner fit's history
     """
@@ -175,6 +181,18 @@ def fit_dynamics(
             "world model model.dynamics and model.latent_transitions(tensors); train the model "
             "with train_model(model, dataset) instead"
         )
+    if reinit:
+        if not callable(getattr(model, "new_dynamics", None)):
+            raise TypeError(
+                f"fit_dynamics(reinit=True) needs {type(model).__name__}.new_dynamics() -> a "
+                "freshly initialised inner world model; define it, or pass reinit=False"
+            )
+        device = next(iter(inner.parameters()), torch.empty(0)).device
+        with torch.random.fork_rng(devices=[]):
+            if seed is not None:
+                torch.manual_seed(seed)
+            inner = model.new_dynamics().to(device)
+        model.dynamics = inner
     model.eval()
     latents = model.latent_transitions(training.dataset_tensors(model, dataset))
     box = gym.spaces.Box(-np.inf, np.inf, (model.latent_dim,), np.float32)

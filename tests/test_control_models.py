@@ -1,5 +1,6 @@
 """State and pixel models that plan on the predicted return: MLP, FrameAE, RewardObjective, iCEM."""
 
+import copy
 import math
 
 import gymnasium as gym
@@ -304,6 +305,31 @@ def test_frame_ae_fit_and_fit_dynamics(pixel_data, tmp_path):
     assert model.reward(z, a, z).shape == (4,)
     loaded = WorldModel.load(model.save(tmp_path / "f"))
     torch.testing.assert_close(loaded.encode(ds.obs[:4]).mean, z)
+
+
+def test_fit_dynamics_reinit_starts_the_inner_model_afresh(pixel_data):
+    env, ds = pixel_data
+    torch.manual_seed(0)
+    model = FrameAE.for_env(env, hidden=32, dynamics_kwargs={"hidden": 16})
+    fit_dynamics(model, ds, epochs=3, seed=0)
+    trained = model.dynamics
+    encoder = [p.clone() for p in model.encoder.parameters()]
+    runs = []
+    for _ in range(2):  # the same seed gives the same new weights and the same fit
+        model.dynamics = trained
+        history = fit_dynamics(model, ds, epochs=1, seed=5, reinit=True)
+        runs.append((model.dynamics, history[-1]["train/loss"]))
+    (first, loss), (second, loss_again) = runs
+    assert first is not trained and second is not first
+    assert loss == loss_again
+    for p, q in zip(first.parameters(), second.parameters()):
+        torch.testing.assert_close(p, q)
+    # not the trained weights continued: one epoch from fresh weights fits worse than four
+    model.dynamics = copy.deepcopy(trained)
+    assert loss > fit_dynamics(model, ds, epochs=1, seed=5)[-1]["train/loss"]
+    assert type(first) is type(trained) and first.hidden == trained.hidden
+    for p, q in zip(encoder, model.encoder.parameters()):
+        assert torch.equal(p, q)
 
 
 def test_frame_ae_inner_defaults_are_stored_merged(pixel_data):

@@ -147,6 +147,8 @@ def test_bad_recipes_name_the_model_and_the_fix():
         Stage("a/b", 1, 16, 1e-3)
     with pytest.raises(ValueError, match=r"method='not a name'"):
         Stage("model", 1, 16, 1e-3, method="not a name")
+    with pytest.raises(ValueError, match=r"Stage 'model' has reinit=True but method=None"):
+        Stage("model", 1, 16, 1e-3, reinit=True)
 
 
 def test_a_decoder_free_model_plans_inside_mpc_agent():

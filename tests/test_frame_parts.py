@@ -254,6 +254,15 @@ def test_fit_dynamics_refuses_a_model_without_inner_dynamics():
     with pytest.raises(TypeError, match="MLP is not a decoupled model"):
         fit_dynamics(MLP((3,), 1), None)
 
+    class NoFreshDynamics(MLP):  # an inner model and codes, but no way to rebuild the inner one
+        dynamics = MLP((3,), 1)
+
+        def latent_transitions(self, data):
+            return data
+
+    with pytest.raises(TypeError, match=r"reinit=True\) needs NoFreshDynamics\.new_dynamics"):
+        fit_dynamics(NoFreshDynamics((3,), 1), None, reinit=True)
+
 
 def test_frame_ae_imports_neither_the_trainer_nor_the_tasks():
     root = Path(__file__).resolve().parents[1] / "ccmbrl" / "models"

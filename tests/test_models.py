@@ -322,5 +322,8 @@ def test_recipe_stages_follow_train_defaults():
         Stage("dynamics", 60, 256, 1e-3, fit_kwargs=False, method="fit_dynamics"),
     ]
     assert [s.epochs for s in model.recipe_stages(refit=True)] == [15, 100]
+    # a refit fits the latent dynamics from fresh weights; the first fit has nothing to reset
+    assert [s.reinit for s in model.recipe_stages(refit=True)] == [False, True]
+    assert not any(s.reinit for s in model.recipe_stages())
     with pytest.raises(TypeError):  # the base class's defaults are read-only
         WorldModel.train_defaults["epochs"] = 1

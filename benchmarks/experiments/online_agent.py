@@ -1,6 +1,6 @@
 """MPCAgent with its defaults on a Gymnasium env, then SB3's evaluate_policy.
 
-python benchmarks/experiments/online_agent.py CartPole-v1 5000 ['{"json": "kwargs"}'] [--seed 0] [--episodes 10]
+python benchmarks/experiments/online_agent.py CartPole-v1 5000 ['{"json": "kwargs"}'] [--seed 0] [--episodes 10] [--save agent.zip]
 
 The last line printed is a JSON object: ``{"seed", "returns", "learn_s", "eval_s"}``.
 """
@@ -24,6 +24,11 @@ parser.add_argument("kwargs", nargs="?", type=json.loads, default={},
                     help='MPCAgent arguments as a JSON object, e.g. \'{"exploration_beta": 0}\'')  # fmt: skip
 parser.add_argument("--seed", type=int, default=0, help="the agent's seed")
 parser.add_argument("--episodes", type=int, default=10, help="evaluate_policy episodes")
+parser.add_argument(
+    "--save",
+    default=None,
+    help="also save the trained agent to this zip (its replay buffer beside it, <name>_buffer)",
+)
 args = parser.parse_args()
 env_id, steps, kw, seed = args.env_id, args.steps, args.kwargs, args.seed
 torch.set_num_threads(1)
@@ -32,6 +37,9 @@ agent = MPCAgent("auto", env_id, seed=seed, verbose=0, **kw)
 print("horizon", agent.horizon, "planner", agent.planner, agent.policy.planner)
 agent.learn(steps)
 tl = time.perf_counter() - t
+if args.save:
+    agent.save(args.save)
+    agent.save_replay_buffer(args.save.removesuffix(".zip") + "_buffer")
 ev_env = gym.make(env_id)
 ev_env.reset(seed=123)
 t = time.perf_counter()

@@ -65,6 +65,10 @@ class Stage:
         stage
     :param method: what runs this stage: a runner of :data:`ccmbrl.recipes.STAGE_RUNNERS`
         (``"fit_dynamics"``) or a method of the model; ``None``: ``fit`` on the model itself
+    :param reinit: start the stage from freshly initialised weights of what it fits: its runner
+        (or method) is called with ``reinit=True`` (``fit_dynamics``: a new inner dynamics model,
+        ``model.new_dynamics()``). Needs a ``method``: ``fit`` on the whole model has no part to
+        re-initialise
     """
 
     name: str
@@ -74,6 +78,7 @@ class Stage:
     plugins: bool = True
     fit_kwargs: bool = True
     method: str | None = None
+    reinit: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name or "/" in self.name:
@@ -88,6 +93,12 @@ class Stage:
                 f"Stage method={self.method!r} must name a stage runner of "
                 "ccmbrl.recipes.STAGE_RUNNERS (e.g. 'fit_dynamics') or a method of the model, "
                 "or be None (train the model itself with fit)"
+            )
+        if self.reinit and self.method is None:
+            raise ValueError(
+                f"Stage {self.name!r} has reinit=True but method=None: fit on the whole model has "
+                "no part to re-initialise; name the runner that re-initialises what it fits "
+                "(e.g. method='fit_dynamics') or leave reinit=False"
             )
 
 

@@ -109,7 +109,8 @@ class FrameAE(WorldModel):
     #: epochs of the inner dynamics on the frozen latents (docs/why-control.md §4). The agent's
     #: refits continue the trained model on the grown replay buffer: 15 passes of the autoencoder
     #: (fewer learned worse, docs/agent.md) and 100 of the cheap latent dynamics (20 left the
-    #: online swing-up far behind, docs/why-control.md §6).
+    #: online swing-up far behind, docs/why-control.md §6), from fresh weights: continuing the
+    #: last refit's dynamics fits the buffer closer and controls worse (docs/agent.md).
     train_defaults = MappingProxyType(
         {  # read-only: a script cannot change it for every caller
             "epochs": 15,
@@ -120,6 +121,7 @@ class FrameAE(WorldModel):
             "dynamics_lr": 1e-3,
             "refit_epochs": 15,
             "refit_dynamics_epochs": 100,
+            "refit_dynamics_reinit": True,
         }
     )
 
@@ -226,13 +228,22 @@ class FrameAE(WorldModel):
         self.position_code = position_code
         self.velocity_code = velocity_code
         self.decoder = mlp([k, self.hidden, self.hidden, pixels.pixels], "relu")
-        self.dynamics = MLP((n,), action_dim, **self.dynamics_kwargs)
+        self.dynamics = self.new_dynamics()
         self.task_weight = float(task_weight)
         if self.task_weight:
             # outputs: the standardised reward and the termination logit
             self.task_head = mlp([2 * n + action_dim, 64, 64, 2], "relu")
             self.register_buffer("reward_stats", torch.tensor([0.0, 1.0]))  # mean, scale
         self.register_load_state_dict_pre_hook(_drop_saved_blur_taps)
+
+    def new_dynamics(self) -> MLP:
+        """A freshly initialised inner dynamics model (``dynamics_kwargs``), from torch's global
+        generator: the first one, and each refit's (:func:`ccmbrl.recipes.fit_dynamics` with
+        ``reinit=True``).
+
+        :return: the new, untrained MLP on the latent
+        """
+        return MLP((self.latent_dim,), self.action_dim, **self.dynamics_kwargs)
 
     @property
     def has_reward(self) -> bool:  # type: ignore[override]
@@ -296,6 +307,7 @@ class FrameAE(WorldModel):
                 r["dynamics_lr"],
                 fit_kwargs=False,
                 method="fit_dynamics",
+                reinit=refit and bool(r.get("refit_dynamics_reinit", False)),
             ),
         ]
 
