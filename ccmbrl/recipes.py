@@ -255,7 +255,8 @@ def train_model(
     :param dynamics_epochs: epochs of the stage named ``"dynamics"`` (decoupled models only)
     :param refit: the model is already trained and this continues it on a grown dataset (the
         agent's refits): the recipe's ``refit_epochs`` / ``refit_dynamics_epochs`` apply where
-        it has them (a warm-started autoencoder needs a few passes, not its first fit's 15)
+        it has them (a warm-started autoencoder needs a few passes, not its first fit's 15),
+        and a stage with ``reinit`` starts from fresh weights (FrameAE's latent dynamics)
     :param stages: ``"all"`` (default): every stage; ``"later"``: every stage but the first, on
         the model as it is (for a decoupled model: the latent dynamics refitted on the codes of
         its current, unchanged encoder; for a one-stage model: nothing, an empty history).

@@ -322,8 +322,13 @@ def test_recipe_stages_follow_train_defaults():
         Stage("dynamics", 60, 256, 1e-3, fit_kwargs=False, method="fit_dynamics"),
     ]
     assert [s.epochs for s in model.recipe_stages(refit=True)] == [15, 100]
-    # a refit fits the latent dynamics from fresh weights; the first fit has nothing to reset
-    assert [s.reinit for s in model.recipe_stages(refit=True)] == [False, True]
-    assert not any(s.reinit for s in model.recipe_stages())
+    # refits continue the latent dynamics' weights unless the recipe says to start afresh
+    assert not any(s.reinit for s in model.recipe_stages(refit=True))
+
+    class Fresh(FrameAE):
+        train_defaults = {**FrameAE.train_defaults, "refit_dynamics_reinit": True}
+
+    assert [s.reinit for s in Fresh(SMALL, 1).recipe_stages(refit=True)] == [False, True]
+    assert not any(s.reinit for s in Fresh(SMALL, 1).recipe_stages())  # nothing to reset yet
     with pytest.raises(TypeError):  # the base class's defaults are read-only
         WorldModel.train_defaults["epochs"] = 1

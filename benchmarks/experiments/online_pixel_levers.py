@@ -39,6 +39,8 @@ parser.add_argument("--env", default="ccmbrl/PixelPendulum-v1", help="the agent'
 parser.add_argument("--episodes", type=int, default=10, help="evaluate_policy episodes")
 parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated, in order")
 parser.add_argument("--dyn-epochs", type=int, default=300, help="epochs of dyn, ens and warm")
+parser.add_argument("--fit-seed", type=int, default=None,
+                    help="seed of the dyn / ens / warm fit (default: the agent's seed)")  # fmt: skip
 args = parser.parse_args()
 torch.set_num_threads(1)
 env_id = args.env
@@ -68,8 +70,9 @@ def evaluate(agent):
 def refit_dynamics(agent, members, fresh=True):
     agent.load_replay_buffer(args.agent.removesuffix(".zip") + "_buffer")
     model = agent.policy.world_model
+    seed = agent.seed if args.fit_seed is None else args.fit_seed
     if members > 1:  # fit_dynamics(reinit=True) rebuilds the model's own inner MLP, one member
-        torch.manual_seed(agent.seed or 0)
+        torch.manual_seed(seed or 0)
         kw = {**model.dynamics_kwargs, "ensemble": members}
         model.dynamics = MLP((model.latent_dim,), model.action_dim, **kw)
     r = model.train_defaults
@@ -79,7 +82,7 @@ def refit_dynamics(agent, members, fresh=True):
         epochs=args.dyn_epochs,
         batch_size=r["dynamics_batch_size"],
         lr=r["dynamics_lr"],
-        seed=agent.seed,
+        seed=seed,
         reinit=fresh and members == 1,
     )
     print(

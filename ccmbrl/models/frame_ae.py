@@ -107,10 +107,11 @@ class FrameAE(WorldModel):
 
     #: The recipe of :func:`ccmbrl.recipes.train_model`: 15 epochs of the autoencoder, then 60
     #: epochs of the inner dynamics on the frozen latents (docs/why-control.md §4). The agent's
-    #: refits continue the trained model on the grown replay buffer: 15 passes of the autoencoder
-    #: (fewer learned worse, docs/agent.md) and 100 of the cheap latent dynamics (20 left the
-    #: online swing-up far behind, docs/why-control.md §6), from fresh weights: continuing the
-    #: last refit's dynamics fits the buffer closer and controls worse (docs/agent.md).
+    #: refits continue the trained autoencoder on the grown replay buffer for 15 passes (fewer
+    #: learned worse, docs/agent.md), then fit the cheap latent dynamics for 100 (20 left the
+    #: online swing-up far behind, docs/why-control.md §6), continuing their weights:
+    #: ``refit_dynamics_reinit`` (fresh weights at every refit) was measured online and learned
+    #: worse (docs/agent.md, "Fresh latent dynamics at every refit").
     train_defaults = MappingProxyType(
         {  # read-only: a script cannot change it for every caller
             "epochs": 15,
@@ -121,7 +122,7 @@ class FrameAE(WorldModel):
             "dynamics_lr": 1e-3,
             "refit_epochs": 15,
             "refit_dynamics_epochs": 100,
-            "refit_dynamics_reinit": True,
+            "refit_dynamics_reinit": False,
         }
     )
 
