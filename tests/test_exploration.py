@@ -89,3 +89,19 @@ def test_refits_use_the_recipes_refit_epochs():
     assert len(main) == FrameAE.train_defaults["refit_epochs"]
     assert len(inner) == FrameAE.train_defaults["refit_dynamics_epochs"]
     assert len([h for h in first if not any(k.startswith("dynamics/") for k in h)]) == 15
+
+
+def test_a_recipe_with_refit_dynamics_reinit_refits_fresh_latent_dynamics():
+    class Fresh(FrameAE):
+        train_defaults = {**FrameAE.train_defaults, "refit_dynamics_reinit": True}
+
+    env = gym.make("ccmbrl/PixelPendulum-v1", dt=0.1)
+    ds = collect(env, 64, seed=0)
+    kept = []
+    for cls in (FrameAE, Fresh):
+        model = cls.for_env(env, hidden=16, dynamics_kwargs={"hidden": 8})
+        train_model(model, ds, seed=0, epochs=1, dynamics_epochs=1, batch_size=64)
+        inner = model.dynamics
+        train_model(model, ds, seed=0, refit=True, stages="later")
+        kept.append(model.dynamics is inner)
+    assert kept == [True, False]  # the default continues its weights; reinit builds new ones
