@@ -29,7 +29,6 @@ from stable_baselines3.common.evaluation import evaluate_policy
 
 import ccmbrl  # noqa: F401  (registers the ccmbrl/ ids)
 from ccmbrl.agents import MPCAgent
-from ccmbrl.models.mlp import MLP
 from ccmbrl.recipes import fit_dynamics
 
 VARIANTS = ("base", "budget", "horizon", "dyn", "ens", "warm")
@@ -47,11 +46,6 @@ env_id = args.env
 unknown = set(args.variants.split(",")) - set(VARIANTS)
 if unknown:
     parser.error(f"--variants {sorted(unknown)} unknown: choose from {','.join(VARIANTS)}")
-
-
-def load(**kw):
-    agent = MPCAgent.load(args.agent, env=gym.make(env_id), **kw)
-    return agent
 
 
 def evaluate(agent):
@@ -73,8 +67,7 @@ def refit_dynamics(agent, members, fresh=True):
     seed = agent.seed if args.fit_seed is None else args.fit_seed
     if members > 1:  # fit_dynamics(reinit=True) rebuilds the model's own inner MLP, one member
         torch.manual_seed(seed or 0)
-        kw = {**model.dynamics_kwargs, "ensemble": members}
-        model.dynamics = MLP((model.latent_dim,), model.action_dim, **kw)
+        model.dynamics = model.new_dynamics(ensemble=members)
     r = model.train_defaults
     history = fit_dynamics(
         model,
@@ -90,20 +83,17 @@ def refit_dynamics(agent, members, fresh=True):
     )
 
 
+saved = MPCAgent.load(args.agent, env=gym.make(env_id))
+overrides = {  # the variants that change the agent's arguments, not its weights
+    "budget": {"planner_kwargs": {**saved.planner_kwargs, "num_samples": 600, "iterations": 6}},
+    "horizon": {"horizon": int(round(1.5 * saved.policy.horizon))},
+}
 out = {}
 for name in args.variants.split(","):
     t = time.perf_counter()
-    saved = MPCAgent.load(args.agent, env=gym.make(env_id))
-    if name == "budget":
-        pk = {**saved.planner_kwargs}
-        agent = load(planner_kwargs={**pk, "num_samples": 600, "iterations": 6})
-    elif name == "horizon":
-        agent = load(horizon=int(round(1.5 * saved.policy.horizon)))
-    elif name in ("dyn", "ens", "warm"):
-        agent = saved
+    agent = MPCAgent.load(args.agent, env=gym.make(env_id), **overrides.get(name, {}))
+    if name in ("dyn", "ens", "warm"):
         refit_dynamics(agent, 5 if name == "ens" else 1, fresh=name != "warm")
-    else:
-        agent = saved
     fit_s = time.perf_counter() - t
     returns = evaluate(agent)
     out[name] = returns

@@ -237,14 +237,16 @@ class FrameAE(WorldModel):
             self.register_buffer("reward_stats", torch.tensor([0.0, 1.0]))  # mean, scale
         self.register_load_state_dict_pre_hook(_drop_saved_blur_taps)
 
-    def new_dynamics(self) -> MLP:
+    def new_dynamics(self, **overrides: Any) -> MLP:
         """A freshly initialised inner dynamics model (``dynamics_kwargs``), from torch's global
         generator: the first one, and each refit's (:func:`ccmbrl.recipes.fit_dynamics` with
         ``reinit=True``).
 
+        :param overrides: :class:`~ccmbrl.models.MLP` arguments replacing ``dynamics_kwargs``'
+            (e.g. ``ensemble=5``)
         :return: the new, untrained MLP on the latent
         """
-        return MLP((self.latent_dim,), self.action_dim, **self.dynamics_kwargs)
+        return MLP((self.latent_dim,), self.action_dim, **{**self.dynamics_kwargs, **overrides})
 
     @property
     def has_reward(self) -> bool:  # type: ignore[override]
