@@ -22,6 +22,7 @@ from ccmbrl.models.frame_parts import (
     FlatPosition,
     FramePixels,
     GaussianBlur,
+    Glimpse,
     SpatialSoftmaxEncoder,
 )
 
@@ -405,3 +406,94 @@ def test_a_velocity_window_trains_saves_and_loads(tmp_path, focus):
 def test_a_velocity_window_beyond_the_frames_is_refused(window):
     with pytest.raises(ValueError, match=r"velocity_frames=.* from 2 to the observation's 5"):
         FrameAE(SHAPE5, 1, velocity_frames=window)
+
+
+# -- the glimpse ----------------------------------------------------------------------------------
+def _square_frames(centres, size=16, half=1):
+    """White frames with a black (2·half+1)² square at each integer ``(x, y)`` centre."""
+    frames = torch.ones(len(centres), size, size)
+    for i, (x, y) in enumerate(centres):
+        frames[i, y - half : y + half + 1, x - half : x + half + 1] = 0.0
+    return frames
+
+
+def test_a_glimpse_centres_on_the_object_that_stands_out_and_follows_it():
+    part = Glimpse((32, 32), blur=0.0)
+    centres = [(9, 10), (16, 16), (22, 12), (12, 21)]
+    frames = _square_frames(centres, size=32)
+    part.mean_frame.copy_(frames.mean(0))  # each square's faint ghost pulls a little
+    found = part.centres(frames)
+    torch.testing.assert_close(found, torch.tensor(centres).float(), atol=0.5, rtol=0)
+    part.mean_frame.fill_(1.0)  # against the plain background: on the square
+    torch.testing.assert_close(
+        part.centres(frames), torch.tensor(centres).float(), atol=0.05, rtol=0
+    )
+    # the crop moves with the object: every crop holds the square at its own centre
+    crops = part(frames).reshape(len(centres), 16, 16)
+    assert part.crop_shape == (16, 16) and part.pixels == 256
+    torch.testing.assert_close(crops, crops[:1].expand_as(crops), atol=0.1, rtol=0)
+    assert crops[0, 7:9, 7:9].max() < 0.2 and crops[0, 0, 0] > 0.9  # dark centre, white corner
+    # uint8 frames give the same crops
+    torch.testing.assert_close(part((frames * 255).to(torch.uint8)), part(frames))
+
+
+def test_a_glimpse_shows_a_part_that_moves_relative_to_the_object():
+    part = Glimpse((32, 32), blur=0.0)
+    frames = _square_frames([(12, 16), (20, 16)], size=32)
+    frames[0, 12:14, 14:16] = frames[1, 12:14, 17:19] = 0.5  # a "pole tip": right, then left
+    part.mean_frame.fill_(1.0)  # the background (two frames' mean would hold both squares)
+    crops = part(frames).reshape(2, 16, 16)
+    # the square lies at the same place in both crops; the tip does not
+    assert crops[:, 7:9, 7:9].max() < 0.2  # the square at the centre of both
+    assert (crops[0] - crops[1]).abs().max() > 0.25
+
+
+def test_frame_ae_with_a_glimpse_codes_trains_saves_and_loads(tmp_path):
+    model = _tiny(glimpse=2)
+    plain = _tiny()
+    assert model.latent_dim == 2 * (4 + 2) and plain.latent_dim == 8
+    assert isinstance(model.glimpse_part, Glimpse) and not hasattr(plain, "glimpse_part")
+    assert model.config()["glimpse"] == 2 and "glimpse" not in plain.config()
+    obs = _obs(8)
+    model.train()
+    batch = {"obs": obs, "next_obs": torch.roll(obs, 1, 0), "action": torch.zeros(8, 1)}
+    loss, info = model.loss(batch)
+    assert info["train/glimpse"] > 0
+    torch.testing.assert_close(
+        loss.detach(), torch.tensor(info["train/reconstruction"] + info["train/glimpse"])
+    )
+    loss.backward()
+    assert all(p.grad is not None for p in model.glimpse_encoder.parameters())
+    assert all(p.grad is not None for p in model.glimpse_decoder.parameters())
+    # prepare set the glimpse's means from the data (not the 0.5 they start at)
+    assert not torch.allclose(model.glimpse_mean, torch.full_like(model.glimpse_mean, 0.5))
+    model.eval()
+    loaded = WorldModel.load(model.save(tmp_path / "g"))
+    assert loaded.glimpse == 2
+    _assert_same(model, loaded)
+    # the glimpse's entries change with the crop's content, the frame code's do not
+    e = model.encode_frames(obs[:, -1])
+    assert e.shape == (8, 6)
+
+
+@pytest.mark.parametrize(
+    "kwargs, words",
+    [
+        (dict(glimpse=-1), "glimpse=-1 must be a whole number"),
+        (dict(glimpse=True), "glimpse=True must be a whole number"),
+        (dict(glimpse=2, position_dim=2, circle=True), "leave circle and configuration unset"),
+        (dict(glimpse=2, configuration=("linear", "angle")), "leave circle and configuration"),
+    ],
+)
+def test_glimpse_errors_name_the_value_and_the_fix(kwargs, words):
+    with pytest.raises(ValueError, match=words):
+        FrameAE(SHAPE, 1, **kwargs)
+
+
+def test_a_glimpse_refuses_odd_frames():
+    with pytest.raises(
+        ValueError, match=r"even frame sides of at least 8 pixels \(got \(15, 16\)\)"
+    ):
+        Glimpse((15, 16))
+    with pytest.raises(ValueError, match="blur=-1.0 must be >= 0"):
+        Glimpse((16, 16), blur=-1.0)

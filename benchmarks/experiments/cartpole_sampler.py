@@ -27,6 +27,7 @@ SPEC = xp.ExperimentSpec(
 
 parser = xp.spec_parser(SPEC, __doc__)
 parser.add_argument("--theta-max", type=float, default=0.2095, help="pole box half-width (rad)")
+parser.add_argument("--save", default=None, help="save the trained model here (for diagnosis)")
 torch.set_num_threads(1)
 spec, args = xp.spec_from_argv(parser)
 env = xp.make_env(spec)
@@ -38,6 +39,8 @@ model = xp.build_model(spec, env)
 t0 = time.perf_counter()
 xp.train(spec, model, ds)
 print(f"train {time.perf_counter() - t0:.0f} s", flush=True)
+if args.save:
+    print("saved", model.save(args.save), flush=True)
 probe = xp.probe(model, held_out)["quadratic"]
 print({k: round(v, 3) for k, v in probe.items()}, flush=True)
 r = xp.score(spec, model, env)

@@ -35,6 +35,7 @@ from ccmbrl.models.frame_parts import (
     ConfigurationPosition,
     ConfigurationVelocity,
     FramePixels,
+    Glimpse,
     SpatialSoftmaxEncoder,
 )
 from ccmbrl.models.mlp import MLP, mlp
@@ -103,6 +104,13 @@ class FrameAE(WorldModel):
         the encoder, so the code must keep what the reward and the episode's end depend on
         (the TD-MPC lead; the inner dynamics still fit their own heads on the frozen codes).
         0 (default): reconstruction alone
+    :param glimpse: code entries for a :class:`~ccmbrl.models.frame_parts.Glimpse`: a
+        full-resolution crop of half the frame's sides, centred where the frame differs most
+        from the mean frame, encoded by its own encoder (``encoder``) and reconstructed by its
+        own decoder, appended to the flat position code (its velocity too). A part that moves
+        relative to the most salient object (a pole on its cart) then fills the crop instead of
+        a few pixels of the pooled frame. 0 (default): none; flat codes only (not with
+        ``circle`` or ``configuration``)
     """
 
     #: The recipe of :func:`ccmbrl.recipes.train_model`: 15 epochs of the autoencoder, then 60
@@ -150,6 +158,7 @@ class FrameAE(WorldModel):
         recon_focus: float = 0.0,
         velocity_frames: int | None = None,
         task_weight: float = 0.0,
+        glimpse: int = 0,
     ) -> None:
         obs_shape = tuple(int(s) for s in obs_shape)
         _check_weight(task_weight, "task_weight", "reconstruction alone; e.g. 10 makes the code "
@@ -172,6 +181,16 @@ class FrameAE(WorldModel):
                 f"observation's {obs_shape[0]} frames: pass e.g. velocity_frames=2, or make the "
                 "env with more frames (gym.make(id, frames=5))"
             )
+        if isinstance(glimpse, bool) or not isinstance(glimpse, int) or glimpse < 0:
+            raise ValueError(
+                f"glimpse={glimpse!r} must be a whole number of code entries >= 0 (0: no "
+                "glimpse; e.g. 2)"
+            )
+        if glimpse and (circle or configuration is not None):
+            raise ValueError(
+                f"glimpse={glimpse} extends a flat position code: leave circle and "
+                f"configuration unset (got circle={circle!r}, configuration={configuration!r})"
+            )
         if configuration is not None:
             position_code = ConfigurationPosition(configuration)
             k = position_code.dim
@@ -185,17 +204,17 @@ class FrameAE(WorldModel):
             configuration = position_code.configuration
         else:
             k = 4 if position_dim is None else int(position_dim)
-            position_code = POSITION_CODES[bool(circle)](k)
+            position_code = POSITION_CODES[bool(circle)](k + glimpse)
             if velocity not in VELOCITY_CODES:
                 names = " or ".join(map(repr, VELOCITY_CODES))
                 raise ValueError(f"velocity={velocity!r} is unknown: use {names}")
-            velocity_code = VELOCITY_CODES[velocity](k, velocity_scale)
+            velocity_code = VELOCITY_CODES[velocity](k + glimpse, velocity_scale)
         if velocity_code.needs_circle and not circle:
             raise ValueError(
                 f"velocity={velocity!r} needs circle=True (an angle between codes on the unit "
                 "circle): or pass velocity='difference'"
             )
-        n = k + velocity_code.size
+        n = k + glimpse + velocity_code.size
         if latent_dim is not None and int(latent_dim) != n:
             rule = velocity_code.latent_rule
             raise ValueError(f"latent_dim={latent_dim} must be {rule} = {n}")
@@ -229,6 +248,18 @@ class FrameAE(WorldModel):
         self.position_code = position_code
         self.velocity_code = velocity_code
         self.decoder = mlp([k, self.hidden, self.hidden, pixels.pixels], "relu")
+        self.glimpse = int(glimpse)
+        if self.glimpse:
+            self.glimpse_part = Glimpse(obs_shape[1:], self.blur)
+            self.glimpse_encoder = FRAME_ENCODERS[encoder](
+                self.glimpse_part.crop_shape,
+                self.glimpse,
+                hidden=self.hidden,
+                temperature=self.keypoint_temperature,
+            )
+            n_crop = self.glimpse_part.pixels
+            self.glimpse_decoder = mlp([self.glimpse, self.hidden, self.hidden, n_crop], "relu")
+            self.register_buffer("glimpse_mean", torch.full((n_crop,), 0.5))
         self.dynamics = self.new_dynamics()
         self.task_weight = float(task_weight)
         if self.task_weight:
@@ -332,6 +363,7 @@ class FrameAE(WorldModel):
             **({"recon_focus": self.recon_focus} if self.recon_focus else {}),
             **({"task_weight": self.task_weight} if self.task_weight else {}),
             "velocity_frames": self.velocity_frames,
+            **({"glimpse": self.glimpse} if self.glimpse else {}),
         }
 
     @classmethod
@@ -345,12 +377,20 @@ class FrameAE(WorldModel):
         return cls(**{"velocity_frames": 2, **config})
 
     # -- codes ---------------------------------------------------------------------------------
-    def _code(self, pixels: torch.Tensor) -> torch.Tensor:
-        return self.position_code(self.encoder(pixels - self.mean_frame))
+    def _inputs(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """What the codes are learned on: the pooled frames, and the glimpses (or ``None``)."""
+        frames = frames.to(self.device)
+        return self.pixels(frames), self.glimpse_part(frames) if self.glimpse else None
+
+    def _code(self, pixels: torch.Tensor, crops: torch.Tensor | None = None) -> torch.Tensor:
+        e = self.encoder(pixels - self.mean_frame)
+        if crops is not None:
+            e = torch.cat([e, self.glimpse_encoder(crops - self.glimpse_mean)], -1)
+        return self.position_code(e)
 
     def _frame_logits(self, e: torch.Tensor) -> torch.Tensor:
         mean = self.mean_frame.clamp(1e-3, 1 - 1e-3)
-        return self.decoder(e) + torch.log(mean / (1 - mean))
+        return self.decoder(e[..., : self.position_dim]) + torch.log(mean / (1 - mean))
 
     def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
         """Position codes ``(..., k)`` of single frames ``(..., H, W)`` (uint8 or [0, 1] floats).
@@ -358,7 +398,7 @@ class FrameAE(WorldModel):
         :param frames: frames
         :return: codes
         """
-        return self._code(self.pixels(frames.to(self.device)))
+        return self._code(*self._inputs(frames))
 
     def _earlier_code(self, e_now: torch.Tensor, vel: torch.Tensor, steps: int) -> torch.Tensor:
         """The position code ``steps`` frames before ``e_now`` at the (unscaled) velocity."""
@@ -494,7 +534,12 @@ class FrameAE(WorldModel):
         """
         n = len(data["obs"])
         rows = torch.linspace(0, n - 1, min(n, 4096)).long()
-        self.mean_frame.copy_(self.pixels(data["obs"][rows][:, -1].to(self.device)).mean(0))
+        frames = data["obs"][rows][:, -1].to(self.device)
+        self.mean_frame.copy_(self.pixels(frames).mean(0))
+        if self.glimpse:
+            x = frames.float().div(255.0) if frames.dtype == torch.uint8 else frames.float()
+            self.glimpse_part.mean_frame.copy_(x.mean(0))  # the crops' centres depend on it
+            self.glimpse_mean.copy_(self.glimpse_part(frames).mean(0))
         if self.task_weight and data.get("reward") is not None:
             r = data["reward"].float()
             std = r.std() if len(r) > 1 else r.new_ones(())
@@ -516,8 +561,8 @@ class FrameAE(WorldModel):
         """
         window = self.velocity_frames
         frames = torch.cat([batch["obs"][:, -window:], batch["next_obs"][:, -1:]], 1)
-        x = self.pixels(frames.to(self.device))
-        e = self._code(x)
+        x, crops = self._inputs(frames)
+        e = self._code(x, crops)
         logits = self._frame_logits(e)
         bce = nn.functional.binary_cross_entropy_with_logits(logits, x, reduction="none")
         if self.recon_focus:
@@ -528,8 +573,19 @@ class FrameAE(WorldModel):
             w = err.pow(self.recon_focus)
             bce = bce * (w / w.mean(-1, keepdim=True))
         recon = bce.flatten(1).sum(1).mean() / (window + 1)
+        info: dict[str, Any] = {"train/reconstruction": recon.item()}
+        if crops is not None:
+            mean = self.glimpse_mean.clamp(1e-3, 1 - 1e-3)
+            crop_logits = self.glimpse_decoder(e[..., self.position_dim :])
+            crop_logits = crop_logits + torch.log(mean / (1 - mean))
+            glimpse = nn.functional.binary_cross_entropy_with_logits(
+                crop_logits, crops, reduction="none"
+            )
+            glimpse = glimpse.flatten(1).sum(1).mean() / (window + 1)
+            info["train/glimpse"] = glimpse.item()
+            recon = recon + glimpse
         z = self.window_latent(e[:, :window])
-        info = {"train/reconstruction": recon.item(), "_z": z}
+        info["_z"] = z
         if not self.task_weight:
             return recon, info
         a = batch["action"].to(self.device)

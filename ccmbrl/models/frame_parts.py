@@ -4,6 +4,8 @@ A FrameAE composes, in order:
 
 - :class:`FramePixels`: frames → the pooled, blurred pixel vectors the codes are learned on
   (``downsample``, ``blur``; :class:`GaussianBlur` is its blur);
+- optionally a :class:`Glimpse` (``glimpse``): a full-resolution crop of each frame around where
+  it differs most from the mean frame, encoded into code entries of its own;
 - an encoder, pixels → a ``k``-vector per frame, from :data:`FRAME_ENCODERS` (``encoder``):
   :class:`SpatialSoftmaxEncoder` (``"keypoints"``) or an MLP (``"mlp"``);
 - a position code from :data:`POSITION_CODES` (``circle``): :class:`FlatPosition` leaves the
@@ -41,6 +43,7 @@ __all__ = [
     "FlatPosition",
     "FramePixels",
     "GaussianBlur",
+    "Glimpse",
     "SpatialSoftmaxEncoder",
     "keypoint_encoder",
     "mlp_encoder",
@@ -133,6 +136,100 @@ class FramePixels(nn.Module):
         :return: frames at the env's size
         """
         return self.unpool(frames)
+
+
+class Glimpse(nn.Module):
+    """Frames ``(..., H, W)`` → a full-resolution crop of each, ``(..., H/2 · W/2)`` blurred and
+    flattened, centred where the frame differs most from the mean frame.
+
+    The centre is a fixed attention, not learned: the softmax-weighted centroid (temperature
+    :attr:`sharpness`) of the blurred ``|x − mean|``, i.e. the object that stands out most from
+    the background (a cart-pole's black cart), then a few mean-shift steps on ``|x − mean|``
+    in a Gaussian window of :attr:`locate_blur` pixels, so faint objects elsewhere (the mean
+    frame's ghosts of the object) do not pull the centre off it. Inside the crop that object
+    stays put, so what still varies is what moves *relative to it* (the pole): a code of the
+    crop must hold that part, which a code of the whole frame can leave out because it covers
+    few of its pixels (docs/why-control.md §8).
+
+    :param size: ``(H, W)`` of the env's frames (both even)
+    :param blur: Gaussian blur of the crop, in full-resolution pixels (0: none)
+    """
+
+    #: Softmax temperature of the centre over the blurred deviation from the mean frame (in
+    #: [0, 1] intensity): high enough that the strongest object outweighs a faint, wide one.
+    sharpness = 30.0
+    #: Blur (pixels) of the deviation map the centre is read from (smooths anti-aliased edges),
+    #: and the mean-shift window's standard deviation.
+    locate_blur = 2.0
+    #: Mean-shift steps after the softmax centroid.
+    locate_steps = 3
+
+    def __init__(self, size: tuple[int, int], blur: float = 1.5) -> None:
+        super().__init__()
+        h, w = (int(s) for s in size)
+        if h % 2 or w % 2 or h < 8 or w < 8:
+            raise ValueError(
+                f"a glimpse needs even frame sides of at least 8 pixels (got {(h, w)}): render "
+                "the env at e.g. image_size=(80, 80), or pass glimpse=0"
+            )
+        if not float(blur) >= 0:
+            raise ValueError(f"blur={blur!r} must be >= 0 (0: no blur)")
+        self.size, self.crop_shape = (h, w), (h // 2, w // 2)
+        self.locate = GaussianBlur(self.locate_blur)
+        self.blur: nn.Module = GaussianBlur(blur) if float(blur) > 0 else nn.Identity()
+        self.register_buffer("mean_frame", torch.full((h, w), 0.5))  # set from the data
+        ys, xs = torch.meshgrid(
+            torch.arange(h, dtype=torch.float32),
+            torch.arange(w, dtype=torch.float32),
+            indexing="ij",
+        )
+        self.register_buffer("grid", torch.stack([xs.flatten(), ys.flatten()], -1), False)
+        ch, cw = self.crop_shape
+        # crop offsets from the centre, in pixels
+        oy, ox = torch.meshgrid(
+            torch.arange(ch, dtype=torch.float32) - (ch - 1) / 2,
+            torch.arange(cw, dtype=torch.float32) - (cw - 1) / 2,
+            indexing="ij",
+        )
+        self.register_buffer("offsets", torch.stack([ox, oy], -1), False)  # (ch, cw, 2)
+
+    @property
+    def pixels(self) -> int:
+        """Pixels per crop."""
+        return self.crop_shape[0] * self.crop_shape[1]
+
+    def centres(self, frames: torch.Tensor) -> torch.Tensor:
+        """The crop centres ``(N, 2)`` (pixel ``x, y``) of frames ``(N, H, W)`` in [0, 1].
+
+        :param frames: float frames
+        :return: centres
+        """
+        dev = (frames - self.mean_frame).abs().flatten(1)
+        smooth = self.locate(dev.view(-1, 1, *self.size)).flatten(1)
+        at = torch.softmax(self.sharpness * smooth, -1) @ self.grid
+        for _ in range(self.locate_steps):
+            d2 = (self.grid - at[:, None, :]).square().sum(-1)
+            w = dev * torch.exp(-0.5 * d2 / self.locate_blur**2) + 1e-12
+            at = (w @ self.grid) / w.sum(1, keepdim=True)
+        return at
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        """Blurred, flattened crops of frames ``(..., H, W)`` (uint8 or [0, 1] floats).
+
+        :param frames: frames
+        :return: floats ``(..., crop pixels)``
+        """
+        x = frames.float().div(255.0) if frames.dtype == torch.uint8 else frames.float()
+        lead = x.shape[:-2]
+        x = x.reshape(-1, *self.size)
+        with torch.no_grad():
+            at = self.centres(x)[:, None, None, :] + self.offsets  # (N, ch, cw, 2) pixels
+            h, w = self.size
+            grid = at / at.new_tensor([w - 1, h - 1]) * 2 - 1
+        crops = nn.functional.grid_sample(
+            x.unsqueeze(1), grid, align_corners=True, padding_mode="border"
+        )
+        return self.blur(crops).reshape(*lead, self.pixels)
 
 
 # -- encoders --------------------------------------------------------------------------------------
