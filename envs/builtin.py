@@ -94,6 +94,8 @@ CARTPOLE = EnvRecord(
         "masspole": 0.1,
         "length": 0.5,
         "force_mag": 10.0,
+        # explicit Euler moves x and θ with the old velocities: a push first shows in the frame
+        # after next, so one-step pixel transitions carry nothing of it (docs/why-control.md §8)
         "kinematics_integrator": "euler",
     },
     protocol="cartpole",
