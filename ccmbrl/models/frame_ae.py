@@ -55,8 +55,8 @@ class FrameAE(WorldModel):
 
     :param obs_shape: ``(frames, H, W)`` with ``frames >= 2``
     :param action_dim: model-side action size ``m``
-    :param latent_dim: ``2 · position_dim``, or ``3`` with ``velocity="angle"`` (derived;
-        accepted for a uniform interface)
+    :param latent_dim: ``2 · (position_dim + glimpse)``, or ``3`` with ``velocity="angle"``
+        (derived; accepted for a uniform interface)
     :param position_dim: size ``k`` of the per-frame position code (``None``: 4, a flat code with
         room for two moving parts, the layout for an env whose geometry is not known)
     :param circle: project the position code onto the unit circle (``position_dim == 2``): the
@@ -393,7 +393,8 @@ class FrameAE(WorldModel):
         return self.decoder(e[..., : self.position_dim]) + torch.log(mean / (1 - mean))
 
     def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
-        """Position codes ``(..., k)`` of single frames ``(..., H, W)`` (uint8 or [0, 1] floats).
+        """Position codes ``(..., k + glimpse)`` of single frames ``(..., H, W)`` (uint8 or
+        [0, 1] floats).
 
         :param frames: frames
         :return: codes
