@@ -37,6 +37,7 @@ from ccmbrl.models.frame_parts import (
     FramePixels,
     Glimpse,
     SpatialSoftmaxEncoder,
+    unit_float,
 )
 from ccmbrl.models.mlp import MLP, mlp
 
@@ -379,7 +380,7 @@ class FrameAE(WorldModel):
     # -- codes ---------------------------------------------------------------------------------
     def _inputs(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """What the codes are learned on: the pooled frames, and the glimpses (or ``None``)."""
-        frames = frames.to(self.device)
+        frames = unit_float(frames.to(self.device))  # once, for both parts
         return self.pixels(frames), self.glimpse_part(frames) if self.glimpse else None
 
     def _code(self, pixels: torch.Tensor, crops: torch.Tensor | None = None) -> torch.Tensor:
@@ -538,8 +539,7 @@ class FrameAE(WorldModel):
         frames = data["obs"][rows][:, -1].to(self.device)
         self.mean_frame.copy_(self.pixels(frames).mean(0))
         if self.glimpse:
-            x = frames.float().div(255.0) if frames.dtype == torch.uint8 else frames.float()
-            self.glimpse_part.mean_frame.copy_(x.mean(0))  # the crops' centres depend on it
+            self.glimpse_part.mean_frame.copy_(unit_float(frames).mean(0))  # the crops' centres
             self.glimpse_mean.copy_(self.glimpse_part(frames).mean(0))
         if self.task_weight and data.get("reward") is not None:
             r = data["reward"].float()

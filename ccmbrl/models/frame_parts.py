@@ -47,10 +47,20 @@ __all__ = [
     "SpatialSoftmaxEncoder",
     "keypoint_encoder",
     "mlp_encoder",
+    "unit_float",
 ]
 
 
 # -- pixels ----------------------------------------------------------------------------------------
+def unit_float(frames: torch.Tensor) -> torch.Tensor:
+    """Frames as floats in [0, 1]: uint8 divided by 255, floats as they are.
+
+    :param frames: uint8 or float frames
+    :return: float frames
+    """
+    return frames.float().div(255.0) if frames.dtype == torch.uint8 else frames.float()
+
+
 class GaussianBlur(nn.Module):
     """A separable Gaussian blur of single-channel images ``(N, 1, h, w)``.
 
@@ -124,7 +134,7 @@ class FramePixels(nn.Module):
         :param frames: ``(..., H, W)``, uint8 or floats in [0, 1], on the module's device
         :return: floats ``(..., h·w)``
         """
-        x = frames.float().div(255.0) if frames.dtype == torch.uint8 else frames.float()
+        x = unit_float(frames)
         lead = x.shape[:-2]
         x = self.blur(self.pool(x.reshape(-1, 1, *x.shape[-2:])))
         return x.reshape(*lead, self.pixels)
@@ -219,7 +229,7 @@ class Glimpse(nn.Module):
         :param frames: frames
         :return: floats ``(..., crop pixels)``
         """
-        x = frames.float().div(255.0) if frames.dtype == torch.uint8 else frames.float()
+        x = unit_float(frames)
         lead = x.shape[:-2]
         x = x.reshape(-1, *self.size)
         with torch.no_grad():
