@@ -74,6 +74,9 @@ def dataset_tensors(model: WorldModel, dataset: Any) -> dict[str, torch.Tensor]:
         value = getattr(dataset, name, None)
         if value is not None:
             out[name] = torch.as_tensor(value).reshape(len(obs))
+    prev = getattr(dataset, "prev_action", None)
+    if prev is not None:  # for models whose latent carries the previous action
+        out["prev_action"] = torch.as_tensor(prev, dtype=torch.float32).reshape(len(obs), m)
     return out
 
 

@@ -56,6 +56,16 @@ def r2(pred: np.ndarray, true: np.ndarray) -> float:
 print(f"probe R² of θ on held-out codes: {r2(features(zh[half:]) @ coef, theta_h[half:]):.3f}")
 rng = np.random.default_rng(args.seed)
 latent_env = LatentModelEnv(model, env.action_space)
+
+
+def latent(obs: np.ndarray, before: int) -> torch.Tensor:
+    """The latent of one observation after action ``before`` (a model whose latent carries the
+    previous action reads it, ``model.update``; any other encodes the frames alone)."""
+    prev = latent_env.to_model(np.array([before]))
+    with torch.no_grad():
+        return model.update(model.init_belief(1), torch.as_tensor(obs)[None], prev)
+
+
 pred, true = {0: [], 1: []}, {0: [], 1: []}
 z_pred, z_true = {0: [], 1: []}, {0: [], 1: []}
 for i in range(args.starts):
@@ -65,11 +75,11 @@ for i in range(args.starts):
     for push in (0, 1):
         reset_to_state(env, start, seed=args.seed + i)
         obs, *_ = env.step(first)
-        z0 = model.encode(torch.as_tensor(obs)[None]).mean
+        z0 = latent(obs, first)
         for _ in range(args.k):
             obs, *_, info = env.step(push)  # past 12° too: the effect, not the episode
         true[push].append(info["state"][2])
-        z_true[push].append(model.encode(torch.as_tensor(obs)[None]).mean[0].detach())
+        z_true[push].append(latent(obs, push)[0])
         with torch.no_grad():
             a = latent_env.to_model(np.full(args.k, push))
             zk = latent_env.rollout(z0, a[None, None])[0, 0, -1]
@@ -88,8 +98,10 @@ print(
 )
 # the same in the latent itself, without the probe: the push's effect on the encoded frames
 # against the rollout's
-real = torch.stack(z_true[1]) - torch.stack(z_true[0])
-said = torch.stack(z_pred[1]) - torch.stack(z_pred[0])
+# (the frames' part only: a latent that carries the previous action holds the push there too)
+n = getattr(model, "frame_latent_dim", model.latent_dim)
+real = (torch.stack(z_true[1]) - torch.stack(z_true[0]))[:, :n]
+said = (torch.stack(z_pred[1]) - torch.stack(z_pred[0]))[:, :n]
 cos = torch.nn.functional.cosine_similarity(said, real, dim=-1)
 ratio = said.norm(dim=-1) / real.norm(dim=-1).clamp(min=1e-12)
 print(

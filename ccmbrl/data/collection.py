@@ -14,6 +14,7 @@ from tqdm.auto import tqdm
 from ccmbrl.data.dataset import TransitionDataset
 from ccmbrl.envs import PixelObservation, base_env_id, find_pixel_wrapper, get_state_sampler
 from ccmbrl.envs.dynamics import step_states
+from ccmbrl.models.actions import space_action_dim, to_model_action
 
 _CHUNK = 2048  # transitions per collection chunk (progress-bar granularity)
 
@@ -102,6 +103,10 @@ def _collect_uniform(
         pixel.render_frames(states[lo:hi, f], out=next_obs[lo:hi, -1])
         next_obs[lo:hi, :-1] = obs[lo:hi, 1:]
         bar.update(hi - lo)
+    if f >= 2:  # the history action that moved the state to the last frame of obs
+        prev = to_model_action(space, actions[:, -2]).numpy()
+    else:
+        prev = np.zeros((n, space_action_dim(space)), np.float32)
     return dict(
         obs=obs,
         action=actions[:, -1],
@@ -110,6 +115,7 @@ def _collect_uniform(
         next_state=states[:, -1],
         reward=reward,
         terminated=terminated,
+        prev_action=prev,
     )
 
 
@@ -120,7 +126,9 @@ def _collect_rollout(
     next_buf = np.empty_like(obs_buf)
     actions, states, next_states = [], [], []
     reward, terminated = np.empty(n, np.float32), np.empty(n, bool)
+    first = np.zeros(n, bool)  # an episode's first step: no action before it
     obs, info = env.reset(seed=seed)
+    first[0] = True
     for i in range(n):
         action = act(obs)
         next_obs, r, term, trunc, next_info = env.step(action)
@@ -130,6 +138,7 @@ def _collect_rollout(
         next_states.append(next_info["state"])
         if term or trunc:  # a new episode: never a transition across the boundary
             obs, info = env.reset()
+            first[(i + 1) % n] = True  # (the last step's wraps to row 0, already True)
         else:
             obs, info = next_obs, next_info
         bar.update(1)
@@ -138,6 +147,8 @@ def _collect_rollout(
         action_arr = action_arr.astype(np.int64).reshape(n)
     else:
         action_arr = action_arr.astype(np.float32).reshape(n, *env.action_space.shape)
+    prev = np.roll(to_model_action(env.action_space, action_arr).numpy(), 1, axis=0)
+    prev[first] = 0.0
     return dict(
         obs=obs_buf,
         action=action_arr,
@@ -146,6 +157,7 @@ def _collect_rollout(
         next_state=np.stack(next_states),
         reward=reward,
         terminated=terminated,
+        prev_action=prev,
     )
 
 
@@ -175,7 +187,9 @@ def collect(
     ``obs = [img s0, img s1]``, ``next_obs = [img s1, img s2]``), and a uniform action steps the
     base env's own dynamics (its unwrapped ``state`` is set, then ``step``) to the next state.
     ``"rollout"``: episodes from resets under ``policy`` (default: uniform random actions),
-    never a transition across an episode boundary.
+    never a transition across an episode boundary. Both write ``prev_action``, the model-space
+    action before each ``obs``'s last frame (zeros at an episode's first step, and for
+    ``frames=1`` uniform samples, whose observation has no history).
 
     :param env: a pixel env id (e.g. ``"ccmbrl/PixelPendulum-v1"``) or pixel env instance
     :param n: number of transitions

@@ -39,7 +39,11 @@ class TransitionDataset:
     Fields (torch tensors, first dimension N): ``obs`` and ``next_obs`` uint8 ``(N, F, H, W)``;
     ``action`` the raw env actions (float32 ``(N, *shape)`` for Box, int64 ``(N,)`` for
     Discrete); ``state``, ``next_state`` float64 ``(N, d)``; ``reward`` float32 ``(N,)``;
-    ``terminated`` bool ``(N,)``. Optional fields are ``None`` when absent.
+    ``terminated`` bool ``(N,)``; ``prev_action`` float32 ``(N, m)``, the *model-space* action
+    (:func:`ccmbrl.models.to_model_action`) taken just before the last frame of ``obs``, zeros
+    where none was (an episode's first step): what a world model whose latent carries the
+    previous action reads (``FrameAE(previous_action=True)``). Optional fields are ``None`` when
+    absent.
 
     :param td: the backing TensorDict with ``batch_size=[N]``
     :param observation_space: the pixel env's observation space
@@ -81,6 +85,7 @@ class TransitionDataset:
         next_state: torch.Tensor | None = None,
         reward: torch.Tensor | None = None,
         terminated: torch.Tensor | None = None,
+        prev_action: torch.Tensor | None = None,
         env_id: str | None = None,
         meta: dict[str, Any] | None = None,
     ) -> TransitionDataset:
@@ -95,6 +100,8 @@ class TransitionDataset:
         :param next_state: true next states ``(N, d)`` (optional)
         :param reward: rewards ``(N,)`` (optional)
         :param terminated: termination flags ``(N,)`` (optional)
+        :param prev_action: model-space actions ``(N, m)`` taken before each ``obs``'s last
+            frame, zeros at an episode's first step (optional)
         :param env_id: the Gymnasium id, if known
         :param meta: free-form JSON-able metadata
         :return: the dataset
@@ -107,6 +114,7 @@ class TransitionDataset:
             next_state=next_state,
             reward=reward,
             terminated=terminated,
+            prev_action=prev_action,
         )
         tensors = {k: torch.as_tensor(v) for k, v in given.items() if v is not None}
         n = {k: v.shape[0] if v.dim() else None for k, v in tensors.items()}
@@ -137,6 +145,10 @@ class TransitionDataset:
     next_state = property(lambda self: self._get("next_state"), doc="float64 (N, d) next states")
     reward = property(lambda self: self._get("reward"), doc="float32 (N,) rewards")
     terminated = property(lambda self: self._get("terminated"), doc="bool (N,) terminations")
+    prev_action = property(
+        lambda self: self._get("prev_action"),
+        doc="float32 (N, m) model-space actions before each obs's last frame (zeros: none)",
+    )
 
     def __len__(self) -> int:
         return int(self._td.batch_size[0])

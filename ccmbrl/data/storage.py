@@ -61,7 +61,9 @@ _HASHERS: dict[str, Any] = {
 _ARRAY_DIGESTS = tuple(_HASHERS)
 #: header key of the checksum over the header's canonical content (hash: ``DIGEST``)
 HEADER_CHECKSUM = "header_checksum"
-_FIELDS = ("obs", "action", "next_obs", "state", "next_state", "reward", "terminated")
+_FIELDS = (
+    "obs", "action", "next_obs", "state", "next_state", "reward", "terminated", "prev_action",
+)  # fmt: skip
 _REQUIRED = ("obs", "action", "next_obs")
 _WRITE_BYTES = 1 << 24  # bytes per write (and hash update) when saving
 _PARALLEL_BYTES = 1 << 23  # verify arrays in threads when together larger than this

@@ -149,7 +149,9 @@ class LatentMPC:
         ``RewardObjective``) or a name the controller resolves (``"auto"``, ``"return"``,
         ``"quadratic"`` with ``goal_latent``)
     :param action_space: the env's action space
-    :param latent_fn: ``(obs, info) -> (1, n)`` latent; default: ``model``'s encoder mean
+    :param latent_fn: ``(obs, info) -> (1, n)`` latent; default: ``model``'s encoder mean, or
+        for a recurrent model (``model.is_recurrent``) its belief, filtered by the controller
+        with the action it returned before
     :param goal_latent: the goal latent of ``objective="quadratic"``
     :param cost_Q: latent weight of ``objective="quadratic"``
     :param cost_R: action weight of ``objective="quadratic"``
@@ -176,6 +178,8 @@ class LatentMPC:
             cost_Q=cost_Q,
             cost_R=cost_R,
         )
+        #: the controller filters the model's belief (a recurrent model, no ``latent_fn``)
+        self.filters = latent_fn is None and self.controller.recurrent
         self.latent_fn = latent_fn or encoder_latent_fn(model)
 
     @property
@@ -213,6 +217,8 @@ class LatentMPC:
         :param info: info (the oracle's latent is ``info["state"]``)
         :return: env action
         """
+        if self.filters:
+            return self.controller.act(torch.as_tensor(obs).unsqueeze(0))[0]
         return self.controller.plan(self.latent_fn(obs, info))[0]
 
 

@@ -56,8 +56,9 @@ class FrameAE(WorldModel):
 
     :param obs_shape: ``(frames, H, W)`` with ``frames >= 2``
     :param action_dim: model-side action size ``m``
-    :param latent_dim: ``2 · (position_dim + glimpse)``, or ``3`` with ``velocity="angle"``
-        (derived; accepted for a uniform interface)
+    :param latent_dim: ``2 · (position_dim + glimpse)``, or ``3`` with ``velocity="angle"``,
+        plus ``action_dim`` with ``previous_action`` (derived; accepted for a uniform interface;
+        checked without the action part)
     :param position_dim: size ``k`` of the per-frame position code (``None``: 4, a flat code with
         room for two moving parts, the layout for an env whose geometry is not known)
     :param circle: project the position code onto the unit circle (``position_dim == 2``): the
@@ -112,6 +113,15 @@ class FrameAE(WorldModel):
         relative to the most salient object (a pole on its cart) then fills the crop instead of
         a few pixels of the pooled frame. 0 (default): none; flat codes only (not with
         ``circle`` or ``configuration``)
+    :param previous_action: append the model-space action taken before the observation's last
+        frame to the latent, ``z = [frame latent, a_{t-1}]``, and make the model recurrent
+        (:attr:`is_recurrent`): the controller then fills that part with the action it returned
+        before (:meth:`update`), and :meth:`transition` carries the new action into it. Why: an
+        env that moves the positions with the *old* velocities (explicit Euler, Gymnasium's
+        CartPole) shows a push only one frame later, so the frame pair alone is not a state;
+        with ``a_{t-1}`` it is again (docs/why-control.md §8). Training data needs
+        ``prev_action`` (:func:`ccmbrl.data.collect` writes it). ``False`` (default): the
+        latent of the frames alone
     """
 
     #: The recipe of :func:`ccmbrl.recipes.train_model`: 15 epochs of the autoencoder, then 60
@@ -160,6 +170,7 @@ class FrameAE(WorldModel):
         velocity_frames: int | None = None,
         task_weight: float = 0.0,
         glimpse: int = 0,
+        previous_action: bool = False,
     ) -> None:
         obs_shape = tuple(int(s) for s in obs_shape)
         _check_weight(task_weight, "task_weight", "reconstruction alone; e.g. 10 makes the code "
@@ -216,14 +227,25 @@ class FrameAE(WorldModel):
                 "circle): or pass velocity='difference'"
             )
         n = k + glimpse + velocity_code.size
-        if latent_dim is not None and int(latent_dim) != n:
-            rule = velocity_code.latent_rule
-            raise ValueError(f"latent_dim={latent_dim} must be {rule} = {n}")
+        if not isinstance(previous_action, bool):
+            raise ValueError(
+                f"previous_action={previous_action!r} must be True or False (True: the latent "
+                "also holds the action taken before the last frame)"
+            )
+        extra = int(action_dim) if previous_action else 0
+        if latent_dim is not None and int(latent_dim) != n + extra:
+            rule = velocity_code.latent_rule + (" + action_dim" if extra else "")
+            raise ValueError(f"latent_dim={latent_dim} must be {rule} = {n + extra}")
         if encoder not in FRAME_ENCODERS:
             names = " or ".join(map(repr, FRAME_ENCODERS))
             raise ValueError(f"encoder={encoder!r} is unknown: use {names}")
         pixels = FramePixels(obs_shape[1:], downsample, blur)
-        super().__init__(obs_shape, action_dim, n)
+        super().__init__(obs_shape, action_dim, n + extra)
+        #: size of the frames' part of the latent (the whole latent without ``previous_action``)
+        self.frame_latent_dim = n
+        self.previous_action = previous_action
+        #: with ``previous_action`` the controller carries the action into the latent
+        self.is_recurrent = previous_action
         self.position_dim, self.circle, self.velocity = k, bool(circle), velocity
         self.velocity_scale, self.hidden = velocity_code.scale, int(hidden)
         # stored merged, so a saved model rebuilds the same inner network if the defaults move
@@ -365,6 +387,7 @@ class FrameAE(WorldModel):
             **({"task_weight": self.task_weight} if self.task_weight else {}),
             "velocity_frames": self.velocity_frames,
             **({"glimpse": self.glimpse} if self.glimpse else {}),
+            **({"previous_action": True} if self.previous_action else {}),
         }
 
     @classmethod
@@ -422,14 +445,46 @@ class FrameAE(WorldModel):
 
     def encode(self, obs: torch.Tensor) -> torch.distributions.Normal:
         """A point mass at ``[e(x_t), s · (e(x_t) − e(x_{t-1}))]`` (or the angle form; with
-        ``velocity_frames > 2`` the velocity is the slope over the window).
+        ``velocity_frames > 2`` the velocity is the slope over the window). With
+        ``previous_action`` the action part is zeros: an observation alone does not show the
+        action before it (:meth:`update` fills it in).
 
         :param obs: observations ``(..., F, H, W)``, uint8 or float in [0, 1]
         :return: Normal with batch shape ``(..., latent_dim)``
         """
         x = self.preprocess(obs)
         z = self.window_latent(self.encode_frames(x[..., -self.velocity_frames :, :, :]))
+        if self.previous_action:  # unknown here: zeros, as at an episode's first step
+            z = torch.cat([z, z.new_zeros(*z.shape[:-1], self.action_dim)], -1)
         return torch.distributions.Normal(z, torch.full_like(z, 1e-6), validate_args=False)
+
+    def update(self, belief: torch.Tensor, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The latent of ``obs``; with ``previous_action``, its action part is ``action`` (the
+        model-space action taken before ``obs``'s last frame, zeros at an episode's first step).
+
+        :param belief: the latent before (unused: the frames hold the rest)
+        :param obs: observations ``(B, F, H, W)``
+        :param action: model-space actions ``(B, m)``
+        :return: latents ``(B, latent_dim)``
+        """
+        z = self.encode(obs).mean
+        if not self.previous_action:
+            return z
+        a = torch.as_tensor(action, dtype=z.dtype, device=z.device).reshape(len(z), -1)
+        return torch.cat([z[..., : self.frame_latent_dim], a], -1)
+
+    def _with_previous(self, z: torch.Tensor, action: Any) -> torch.Tensor:
+        """The frames' latents with the previous actions appended (``previous_action`` only)."""
+        if not self.previous_action:
+            return z
+        if action is None:
+            raise ValueError(
+                "FrameAE(previous_action=True) needs each transition's prev_action (the "
+                "model-space action before obs's last frame): train it on data from "
+                "ccmbrl.data.collect, which writes it (MPCAgent's replay buffer keeps none), or "
+                "build the model without previous_action"
+            )
+        return torch.cat([z, torch.as_tensor(action, dtype=z.dtype, device=z.device)], -1)
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """Pixel probabilities of the frames ``(..., F, H, W)``: the current frame from the
@@ -452,7 +507,7 @@ class FrameAE(WorldModel):
         :return: logits ``(..., F, pixels)``
         """
         F = self.obs_shape[0]
-        e_now, vel = self.velocity_code.split(z)
+        e_now, vel = self.velocity_code.split(z[..., : self.frame_latent_dim])
         codes = torch.stack(
             [self.velocity_code.earlier(e_now, vel, F - 1 - i) for i in range(F)], -2
         )
@@ -464,9 +519,12 @@ class FrameAE(WorldModel):
 
         :param z: latents ``(..., latent_dim)``
         :param a: model-space actions ``(..., m)``
-        :return: next latents
+        :return: next latents (with ``previous_action``: their action part is ``a``)
         """
-        return self.dynamics.transition(z, a)
+        z_next = self.dynamics.transition(z, a)
+        if not self.previous_action:
+            return z_next
+        return torch.cat([z_next[..., : self.frame_latent_dim], a.to(z_next.dtype)], -1)
 
     def reward(self, z: torch.Tensor, a: torch.Tensor, z_next: torch.Tensor) -> torch.Tensor:
         """Predicted reward (inner model's head).
@@ -495,9 +553,16 @@ class FrameAE(WorldModel):
 
         :param z: latents
         :param a: model-space actions
-        :return: ``(A, B)``
+        :return: ``(A, B)`` (with ``previous_action``: the action part's rows are ``[0, I]``,
+            as :meth:`transition` copies the action there)
         """
-        return self.dynamics.linearize(z, a)
+        A, B = self.dynamics.linearize(z, a)
+        if not self.previous_action:
+            return A, B
+        n, m = self.frame_latent_dim, self.action_dim
+        eye = torch.eye(m, dtype=B.dtype, device=B.device).expand(*B.shape[:-2], m, m)
+        A = torch.cat([A[..., :n, :], torch.zeros_like(A[..., n:, :])], -2)
+        return A, torch.cat([B[..., :n, :], eye], -2)
 
     # -- training ------------------------------------------------------------------------------
     def latent_transitions(
@@ -508,7 +573,9 @@ class FrameAE(WorldModel):
         given.
 
         :param data: tensors of first dimension N: ``obs``, ``next_obs``, ``action``, optional
-            ``reward`` and ``terminated`` (e.g. :func:`ccmbrl.training.dataset_tensors`)
+            ``reward`` and ``terminated`` (e.g. :func:`ccmbrl.training.dataset_tensors`); with
+            ``previous_action`` also ``prev_action``, which goes into the ``obs`` latents (and
+            ``action`` into the ``next_obs`` latents)
         :param chunk: transitions encoded at a time (bounds the memory)
         :return: tensors of first dimension N
         """
@@ -517,10 +584,12 @@ class FrameAE(WorldModel):
             obs, nxt = data["obs"][i : i + chunk], data["next_obs"][i : i + chunk]
             with torch.no_grad():
                 e = self.encode_frames(torch.cat([obs[:, -w:], nxt[:, -1:]], 1))
+            action, prev = data["action"][i : i + chunk], data.get("prev_action")
+            prev = None if prev is None else prev[i : i + chunk]
             out = {
-                "obs": self.window_latent(e[:, :w]),
-                "next_obs": self.window_latent(e[:, 1:]),
-                "action": data["action"][i : i + chunk],
+                "obs": self._with_previous(self.window_latent(e[:, :w]), prev),
+                "next_obs": self._with_previous(self.window_latent(e[:, 1:]), action),
+                "action": action,
             }
             for key in ("reward", "terminated"):
                 if data.get(key) is not None:
@@ -586,7 +655,7 @@ class FrameAE(WorldModel):
             info["train/glimpse"] = glimpse.item()
             recon = recon + glimpse
         z = self.window_latent(e[:, :window])
-        info["_z"] = z
+        info["_z"] = self._with_previous(z, batch.get("prev_action"))
         if not self.task_weight:
             return recon, info
         a = batch["action"].to(self.device)
