@@ -22,6 +22,7 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
 from ccmbrl._atomic import OwnerLock, remove_stale_leftovers
 from ccmbrl.data import TransitionDataset
+from ccmbrl.models import space_action_dim, to_model_action
 from ccmbrl.training import check_dataset_env
 
 __all__ = [
@@ -126,6 +127,7 @@ def transitions(
     next_obs: Any,
     reward: Any,
     terminated: Any,
+    prev_action: Any = None,
 ) -> TensorDict:
     """A batch of transitions in the buffer's layout (raw env actions, as in datasets).
 
@@ -136,6 +138,9 @@ def transitions(
     :param next_obs: next observations ``(N, *obs_shape)``
     :param reward: rewards ``(N,)``
     :param terminated: termination flags ``(N,)`` (not time-limit truncation)
+    :param prev_action: model-space actions ``(N, m)`` taken before each ``obs``'s last frame
+        (zeros at an episode's first step); ``None``: unknown, stored as NaN so a model that
+        reads it refuses the rows (an offline dataset saved without it)
     :return: a TensorDict of batch size ``[N]``
     """
     if isinstance(action_space, spaces.Discrete):
@@ -144,6 +149,9 @@ def transitions(
         action = torch.as_tensor(np.asarray(action), dtype=torch.float32)
         action = action.reshape(-1, *action_space.shape)
     n, shape = action.shape[0], observation_space.shape
+    m = space_action_dim(action_space)
+    if prev_action is None:
+        prev_action = torch.full((n, m), float("nan"))
     return TensorDict(
         obs=torch.as_tensor(np.asarray(obs, dtype=observation_space.dtype)).reshape(n, *shape),
         action=action,
@@ -152,6 +160,7 @@ def transitions(
         ),
         reward=torch.as_tensor(np.asarray(reward), dtype=torch.float32).reshape(n),
         terminated=torch.as_tensor(np.asarray(terminated), dtype=torch.bool).reshape(n),
+        prev_action=torch.as_tensor(np.asarray(prev_action), dtype=torch.float32).reshape(n, m),
         batch_size=[n],
     )
 
@@ -165,6 +174,7 @@ def step_transitions(
     rewards: np.ndarray,
     dones: np.ndarray,
     infos: list,
+    prev_action: Any = None,
 ) -> TensorDict:
     """The transitions of one VecEnv step, with each finished episode's true last observation.
 
@@ -176,6 +186,8 @@ def step_transitions(
     :param rewards: rewards ``(n_envs,)``
     :param dones: episode ends ``(n_envs,)``
     :param infos: the step's infos (``terminal_observation``, ``TimeLimit.truncated``)
+    :param prev_action: model-space actions ``(n_envs, m)`` taken before ``obs`` (zeros where
+        ``obs`` starts an episode)
     :return: a TensorDict of batch size ``[n_envs]``
     """
     # VecEnvs reset automatically: the true next observation of a finished episode is in info.
@@ -186,7 +198,9 @@ def step_transitions(
             if infos[i].get("terminal_observation") is not None:
                 next_obs[i] = infos[i]["terminal_observation"]
             terminated[i] = not infos[i].get("TimeLimit.truncated", False)
-    return transitions(observation_space, action_space, obs, actions, next_obs, rewards, terminated)
+    return transitions(
+        observation_space, action_space, obs, actions, next_obs, rewards, terminated, prev_action
+    )
 
 
 def add_dataset(
@@ -217,6 +231,7 @@ def add_dataset(
     n = len(dataset)
     reward = dataset.reward if dataset.reward is not None else torch.zeros(n)
     done = dataset.terminated if dataset.terminated is not None else torch.zeros(n, dtype=bool)
+    prev = dataset.prev_action
     for i in range(0, n, chunk):
         j = min(n, i + chunk)
         buffer.extend(
@@ -228,6 +243,7 @@ def add_dataset(
                 dataset.next_obs[i:j],
                 reward[i:j],
                 done[i:j],
+                None if prev is None else prev[i:j],
             )
         )
 
@@ -257,6 +273,7 @@ def as_dataset(
         next_obs=td["next_obs"],
         reward=td["reward"],
         terminated=td["terminated"],
+        prev_action=td.get("prev_action", None),
         observation_space=observation_space,
         action_space=action_space,
         env_id=env_id,

@@ -47,7 +47,7 @@ from ccmbrl.agents.exploration import ColoredActionSampler, check_exploration_be
 from ccmbrl.agents.facts import EnvFacts, check_env_id, check_spaces, env_facts, goal_view
 from ccmbrl.agents.policy import MPCPolicy
 from ccmbrl.data import TransitionDataset
-from ccmbrl.models import MODELS, default_model_name
+from ccmbrl.models import MODELS, default_model_name, space_action_dim, to_model_action
 from ccmbrl.models.base import WorldModel
 from ccmbrl.planning import DEFAULT_HORIZON
 from ccmbrl.recipes import train_model
@@ -99,6 +99,7 @@ _STATE = {
     "_last_obs",
     "_last_episode_starts",
     "_last_original_obs",
+    "_last_prev_actions",
     "world_model_config",
     "goal_obs",
     "base_env_id",
@@ -126,6 +127,7 @@ _DROPPABLE = {
     "_last_obs",
     "_last_episode_starts",
     "_last_original_obs",
+    "_last_prev_actions",
     "ep_info_buffer",
     "ep_success_buffer",
 }
@@ -420,6 +422,12 @@ class MPCAgent(BaseAlgorithm):
         :param dones: episode ends ``(n_envs,)``
         :param infos: the step's infos
         """
+        prev = getattr(self, "_last_prev_actions", None)
+        m = space_action_dim(self.action_space)
+        if prev is None or prev.shape != (len(dones), m):  # a fresh env: no action before
+            prev = np.zeros((len(dones), m), np.float32)
+        starts = np.asarray(self._last_episode_starts, dtype=bool).reshape(-1)
+        prev = np.where(starts[:, None], 0.0, prev).astype(np.float32)
         step = step_transitions(
             self.observation_space,
             self.action_space,
@@ -429,11 +437,14 @@ class MPCAgent(BaseAlgorithm):
             rewards,
             dones,
             infos,
+            prev,
         )
         self.replay_buffer.extend(step)
         self._stored_since_main_fit += int(step.batch_size[0])
         self._last_obs = new_obs
         self._last_episode_starts = dones
+        # what the next obs's transition took before it (its row is zeroed if it starts anew)
+        self._last_prev_actions = to_model_action(self.action_space, actions).numpy()
 
     def buffer_dataset(self) -> TransitionDataset:
         """The replay buffer's content as a ``TransitionDataset`` (memory-mapped views, no copy).
@@ -930,7 +941,12 @@ class MPCAgent(BaseAlgorithm):
             raise ValueError(f"{label}: goal_obs is not an array of the observation space's shape")
         self.goal_obs = goal_obs
         if keep_last_obs:
-            for name in ("_last_obs", "_last_episode_starts", "_last_original_obs"):
+            for name in (
+                "_last_obs",
+                "_last_episode_starts",
+                "_last_original_obs",
+                "_last_prev_actions",
+            ):
                 value = saved.get(name)
                 setattr(self, name, value if isinstance(value, np.ndarray) else None)
 

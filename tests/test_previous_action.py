@@ -168,3 +168,51 @@ def test_mpc_controller_treats_the_model_as_recurrent():
     model = _tiny_env_model()
     ctl = MPCController(model, make_planner("cem", horizon=2, seed=0), gym.spaces.Discrete(2))
     assert ctl.recurrent
+
+
+# -- the agent ------------------------------------------------------------------------------------
+def _agent(**kwargs):
+    from ccmbrl.agents import MPCAgent
+
+    env = gym.make(CARTPOLE, max_episode_steps=12)
+    torch.manual_seed(0)
+    model = FrameAE.for_env(env, hidden=8, previous_action=True, dynamics_kwargs={"hidden": 8})
+    return MPCAgent(
+        model, env, planner="cem", horizon=2, seed=0, learning_starts=20, train_freq=20,
+        planner_kwargs=dict(num_samples=8, num_elites=2, iterations=1), **kwargs,
+    )  # fmt: skip
+
+
+def test_the_agents_replay_buffer_holds_the_action_before_each_step(tmp_path):
+    agent = _agent()
+    agent.learn(45)
+    data = agent.buffer_dataset()
+    cont = data.continuity()
+    first = torch.cat([torch.tensor([True]), ~cont[:-1]])
+    assert torch.equal(data.prev_action[first], torch.zeros(int(first.sum()), 2))
+    later = torch.nonzero(~first).reshape(-1)
+    assert len(later) > 20
+    assert torch.equal(data.prev_action[later], torch.eye(2)[data.action[later - 1]])
+    # the buffer round trip keeps it, and so does the agent's own state for a resume
+    agent.save_replay_buffer(tmp_path / "buffer")
+    agent.save(tmp_path / "agent.zip")
+    from ccmbrl.agents import MPCAgent
+
+    env = gym.make(CARTPOLE, max_episode_steps=12)
+    resumed = MPCAgent.load(tmp_path / "agent.zip", env=env, force_reset=False)
+    resumed.load_replay_buffer(tmp_path / "buffer")
+    assert torch.equal(resumed.buffer_dataset().prev_action, data.prev_action)
+    assert np.array_equal(resumed._last_prev_actions, agent._last_prev_actions)
+
+
+def test_a_buffer_seeded_without_prev_action_is_refused_by_the_model_that_reads_it():
+    ds = collect(CARTPOLE, 30, seed=0)
+    bare = TransitionDataset.from_tensors(
+        obs=ds.obs, action=ds.action, next_obs=ds.next_obs, reward=ds.reward,
+        terminated=ds.terminated, observation_space=ds.observation_space,
+        action_space=ds.action_space, env_id=ds.env_id,
+    )  # fmt: skip
+    agent = _agent(dataset=bare)
+    assert torch.isnan(agent.buffer_dataset().prev_action).all()
+    with pytest.raises(ValueError, match="NaN \\(unknown\\) rows"):
+        agent.learn(25)

@@ -41,7 +41,8 @@ class TransitionDataset:
     Discrete); ``state``, ``next_state`` float64 ``(N, d)``; ``reward`` float32 ``(N,)``;
     ``terminated`` bool ``(N,)``; ``prev_action`` float32 ``(N, m)``, the *model-space* action
     (:func:`ccmbrl.models.to_model_action`) taken just before the last frame of ``obs``, zeros
-    where none was (an episode's first step): what a world model whose latent carries the
+    where none was (an episode's first step), NaN where it is unknown (transitions an agent's
+    replay buffer copied from a dataset without it): what a world model whose latent carries the
     previous action reads (``FrameAE(previous_action=True)``). Optional fields are ``None`` when
     absent.
 

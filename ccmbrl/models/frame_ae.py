@@ -120,8 +120,8 @@ class FrameAE(WorldModel):
         env that moves the positions with the *old* velocities (explicit Euler, Gymnasium's
         CartPole) shows a push only one frame later, so the frame pair alone is not a state;
         with ``a_{t-1}`` it is again (docs/why-control.md §8). Training data needs
-        ``prev_action`` (:func:`ccmbrl.data.collect` writes it). ``False`` (default): the
-        latent of the frames alone
+        ``prev_action`` (:func:`ccmbrl.data.collect` and the agent's replay buffer write it).
+        ``False`` (default): the latent of the frames alone
     """
 
     #: The recipe of :func:`ccmbrl.recipes.train_model`: 15 epochs of the autoencoder, then 60
@@ -477,14 +477,16 @@ class FrameAE(WorldModel):
         """The frames' latents with the previous actions appended (``previous_action`` only)."""
         if not self.previous_action:
             return z
-        if action is None:
+        action = None if action is None else torch.as_tensor(action, dtype=z.dtype, device=z.device)
+        if action is None or torch.isnan(action).any():
             raise ValueError(
                 "FrameAE(previous_action=True) needs each transition's prev_action (the "
-                "model-space action before obs's last frame): train it on data from "
-                "ccmbrl.data.collect, which writes it (MPCAgent's replay buffer keeps none), or "
-                "build the model without previous_action"
+                "model-space action before obs's last frame), and the data has "
+                f"{'none' if action is None else 'NaN (unknown) rows'}: collect it with "
+                "ccmbrl.data.collect or an MPCAgent, which write it (a dataset saved by an older "
+                "ccmbrl has none), or build the model without previous_action"
             )
-        return torch.cat([z, torch.as_tensor(action, dtype=z.dtype, device=z.device)], -1)
+        return torch.cat([z, action], -1)
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """Pixel probabilities of the frames ``(..., F, H, W)``: the current frame from the
