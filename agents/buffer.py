@@ -22,7 +22,7 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
 from ccmbrl._atomic import OwnerLock, remove_stale_leftovers
 from ccmbrl.data import TransitionDataset
-from ccmbrl.models import space_action_dim, to_model_action
+from ccmbrl.models import space_action_dim
 from ccmbrl.training import check_dataset_env
 
 __all__ = [
