@@ -60,6 +60,15 @@ def _cartpole_reward(obs: Any, action: Any, next_obs: Any) -> Any:
     return next_obs.new_ones(next_obs.shape[:-1])
 
 
+_CARTPOLE_PHYSICS = {
+    "gravity": 9.8,
+    "masscart": 1.0,
+    "masspole": 0.1,
+    "length": 0.5,
+    "force_mag": 10.0,
+    "kinematics_integrator": "euler",
+}
+
 CARTPOLE = EnvRecord(
     "CartPole-v1",
     goal_state=(0.0, 0.0, 0.0, 0.0),  # centred, upright
@@ -88,17 +97,11 @@ CARTPOLE = EnvRecord(
     # inside the termination limits, with the speeds a random policy reaches
     state_sampler=box_sampler([-2.4, -2.0, -0.2095, -2.5], [2.4, 2.0, 0.2095, 2.5]),
     oracle_family="CartPole",
-    physics={
-        "gravity": 9.8,
-        "masscart": 1.0,
-        "masspole": 0.1,
-        "length": 0.5,
-        "force_mag": 10.0,
-        # explicit Euler moves x and θ with the old velocities: a push first shows in the frame
-        # after next, so one-step pixel transitions carry nothing of it (docs/why-control.md §8)
-        "kinematics_integrator": "euler",
-    },
+    physics=_CARTPOLE_PHYSICS,
     protocol="cartpole",
+    # explicit Euler moves x and θ with the old velocities: a push first shows in the frame
+    # after next, so one-step pixel transitions carry nothing of it (docs/why-control.md §8)
+    action_lag=int(_CARTPOLE_PHYSICS["kinematics_integrator"] == "euler"),
 )
 
 # MountainCarContinuous-v0's flag: the episode ends there, moving right

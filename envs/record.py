@@ -87,6 +87,11 @@ class EnvRecord:
         read (the time step is ``default_dt``, read from ``dt_attribute`` on an env)
     :param protocol: the name of the env's default evaluation protocol
         (a key of ``ccmbrl.evaluation.PROTOCOLS``)
+    :param action_lag: steps before an action shows in the rendered frames: 0 where the next
+        frame shows it (semi-implicit Euler, RK4: the velocity changes first, then moves the
+        positions), 1 where the positions move with the *old* velocities (explicit Euler:
+        Gymnasium's CartPole), so a frame pair alone is no state. Pixel models read it
+        (``FrameAE.task_defaults``: the previous action in the latent)
     """
 
     base_id: str
@@ -116,6 +121,7 @@ class EnvRecord:
     oracle_family: str | None = None
     physics: Mapping[str, Any] | None = None
     protocol: str | None = None
+    action_lag: int = 0
 
     def __post_init__(self) -> None:
         if not isinstance(self.base_id, str) or not self.base_id:
@@ -149,6 +155,13 @@ class EnvRecord:
                 )
         if self.physics is not None:
             set_(self, "physics", MappingProxyType(dict(self.physics)))
+        lag = self.action_lag
+        if isinstance(lag, bool) or not isinstance(lag, int) or lag < 0:
+            raise ValueError(
+                f"action_lag={lag!r} must be a whole number of steps >= 0: 0 where the next "
+                "frame shows an action, 1 for explicit Euler (positions moved by the old "
+                "velocities)"
+            )
 
     # -- time ------------------------------------------------------------------------------------
     def default_horizon(self, dt: float | None = None) -> int:

@@ -290,10 +290,14 @@ def test_task_defaults_of_each_built_in_env_are_todays(base_id):
 
     configuration, layout = BUILT_IN[base_id]
     task = TASKS[base_id]
-    expected = {**layout, "dynamics_kwargs": {"termination": bool(task.terminates)}}
+    memory = {"previous_action": True} if base_id == "CartPole-v1" else {}  # explicit Euler
+    expected = {**layout, **memory, "dynamics_kwargs": {"termination": bool(task.terminates)}}
     assert FrameAE.task_defaults(task) == expected  # before and after Task.configuration lands
     from_configuration = types.SimpleNamespace(
-        configuration=configuration, pixel_model_kwargs={}, terminates=task.terminates
+        configuration=configuration,
+        pixel_model_kwargs={},
+        terminates=task.terminates,
+        action_lag=int(bool(memory)),
     )
     assert FrameAE.task_defaults(from_configuration) == expected
     if getattr(task, "configuration", ()):

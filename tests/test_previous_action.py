@@ -216,3 +216,31 @@ def test_a_buffer_seeded_without_prev_action_is_refused_by_the_model_that_reads_
     assert torch.isnan(agent.buffer_dataset().prev_action).all()
     with pytest.raises(ValueError, match="NaN \\(unknown\\) rows"):
         agent.learn(25)
+
+
+# -- the env fact ---------------------------------------------------------------------------------
+def test_the_cart_poles_record_says_its_frames_lag_and_the_default_pixel_model_reads_it():
+    from ccmbrl.envs import get_env_record
+
+    assert get_env_record("CartPole-v1").action_lag == 1  # explicit Euler
+    for other in ("Pendulum-v1", "Acrobot-v1", "MountainCarContinuous-v0"):
+        assert get_env_record(other).action_lag == 0
+    cartpole = FrameAE.for_env(gym.make(CARTPOLE))
+    pendulum = FrameAE.for_env(gym.make("ccmbrl/PixelPendulum-v1"))
+    assert cartpole.previous_action and cartpole.is_recurrent
+    assert not pendulum.previous_action and not pendulum.is_recurrent
+
+
+@pytest.mark.parametrize("bad", [-1, 0.5, True, "1"])
+def test_action_lag_must_be_a_whole_number_of_steps(bad):
+    from ccmbrl.envs import EnvRecord
+
+    with pytest.raises(ValueError, match="action_lag="):
+        EnvRecord("Mine-v0", action_lag=bad)
+
+
+def test_a_lag_the_model_cannot_carry_is_refused_with_the_reason():
+    from ccmbrl.envs import EnvRecord
+
+    with pytest.raises(ValueError, match="2 steps late.*recurrent model"):
+        FrameAE.task_defaults(EnvRecord("Mine-v0", action_lag=2))

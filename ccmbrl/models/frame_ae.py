@@ -310,8 +310,9 @@ class FrameAE(WorldModel):
     @classmethod
     def task_defaults(cls, task: Any) -> dict[str, Any]:
         """The latent layout for the task's configuration space (:func:`frame_layout` of
-        ``task.configuration``, or the task's own ``pixel_model_kwargs`` where it sets them) and
-        a termination head for envs that terminate.
+        ``task.configuration``, or the task's own ``pixel_model_kwargs`` where it sets them), a
+        termination head for envs that terminate, and ``previous_action`` for an env whose
+        frames show an action one step late (``task.action_lag``: explicit Euler).
 
         :param task: the env's :class:`ccmbrl.tasks.Task` or ``None``
         :return: keyword arguments
@@ -320,7 +321,16 @@ class FrameAE(WorldModel):
             return {}
         chosen = dict(getattr(task, "pixel_model_kwargs", None) or {})
         layout = chosen or frame_layout(getattr(task, "configuration", ()))
-        return {**layout, "dynamics_kwargs": {"termination": bool(task.terminates)}}
+        lag = int(getattr(task, "action_lag", 0))
+        if lag > 1:
+            raise ValueError(
+                f"{task.base_id}'s frames show an action {lag} steps late (action_lag={lag}): "
+                "FrameAE's latent carries one previous action (previous_action=True) and cannot "
+                "make such frames a state; stack its observation differently or use a "
+                "recurrent model"
+            )
+        memory = {"previous_action": True} if lag else {}
+        return {**layout, **memory, "dynamics_kwargs": {"termination": bool(task.terminates)}}
 
     @classmethod
     def merge_task_defaults(
