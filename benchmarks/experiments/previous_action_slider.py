@@ -25,6 +25,7 @@ import torch
 
 from ccmbrl import experiment as xp
 from ccmbrl.envs import box_sampler, register_pixel_env, register_state_sampler
+from ccmbrl.stats import bootstrap_paired
 
 _EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "custom_pixel_env.py"
 _spec = importlib.util.spec_from_file_location("custom_pixel_env", _EXAMPLE)
@@ -97,6 +98,26 @@ def main() -> None:
     for r in rows:
         print(f"{r['integrator']:14} {r['seed']:>4} {r['random']:8.3f} {r['frames']:8.3f} "
               f"{r['previous_action']:12.3f}")  # fmt: skip
+    for name in args.integrators.split(","):
+        paired = {k: np.array([[r[k]] for r in rows if r["integrator"] == name])
+                  for k in ("frames", "previous_action")}  # fmt: skip
+        est, lo, hi = paired_gain(paired)
+        print(f"{name}: previous action − frames, mean over {len(paired['frames'])} seeds "
+              f"{est:+.2f}, 95% bootstrap interval over seeds [{lo:+.2f}, {hi:+.2f}]")  # fmt: skip
+
+
+def paired_gain(returns: dict[str, np.ndarray]) -> tuple[float, float, float]:
+    """Mean paired return gain of the previous action over the frames alone, with a percentile
+    bootstrap interval over seeds (:func:`ccmbrl.stats.bootstrap_paired`).
+
+    :param returns: ``frames`` and ``previous_action``, each ``(n_seeds, 1)`` mean returns
+    :return: ``(estimate, low, high)``
+    """
+
+    def gain(m: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {"gain": (m["previous_action"] - m["frames"]).mean(axis=(1, 2))}
+
+    return bootstrap_paired(returns, gain)["gain"]
 
 
 if __name__ == "__main__":
