@@ -138,7 +138,8 @@ def _collect_rollout(
         next_states.append(next_info["state"])
         if term or trunc:  # a new episode: never a transition across the boundary
             obs, info = env.reset()
-            first[(i + 1) % n] = True  # (the last step's wraps to row 0, already True)
+            if i + 1 < n:
+                first[i + 1] = True
         else:
             obs, info = next_obs, next_info
         bar.update(1)

@@ -462,11 +462,15 @@ class FrameAE(WorldModel):
         :param obs: observations ``(..., F, H, W)``, uint8 or float in [0, 1]
         :return: Normal with batch shape ``(..., latent_dim)``
         """
-        x = self.preprocess(obs)
-        z = self.window_latent(self.encode_frames(x[..., -self.velocity_frames :, :, :]))
+        z = self._frames_latent(obs)
         if self.previous_action:  # unknown here: zeros, as at an episode's first step
             z = torch.cat([z, z.new_zeros(*z.shape[:-1], self.action_dim)], -1)
         return torch.distributions.Normal(z, torch.full_like(z, 1e-6), validate_args=False)
+
+    def _frames_latent(self, obs: torch.Tensor) -> torch.Tensor:
+        """The latent of the observation's frames (of its velocity window), without an action."""
+        x = self.preprocess(obs)
+        return self.window_latent(self.encode_frames(x[..., -self.velocity_frames :, :, :]))
 
     def update(self, belief: torch.Tensor, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The latent of ``obs``; with ``previous_action``, its action part is ``action`` (the
@@ -477,11 +481,10 @@ class FrameAE(WorldModel):
         :param action: model-space actions ``(B, m)``
         :return: latents ``(B, latent_dim)``
         """
-        z = self.encode(obs).mean
+        z = self._frames_latent(obs)
         if not self.previous_action:
             return z
-        a = torch.as_tensor(action, dtype=z.dtype, device=z.device).reshape(len(z), -1)
-        return torch.cat([z[..., : self.frame_latent_dim], a], -1)
+        return self._with_previous(z, torch.as_tensor(action).reshape(len(z), -1))
 
     def _with_previous(self, z: torch.Tensor, action: Any) -> torch.Tensor:
         """The frames' latents with the previous actions appended (``previous_action`` only)."""
