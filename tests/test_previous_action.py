@@ -143,12 +143,25 @@ def test_latent_dim_counts_the_action_part():
 
 
 # -- the controllers ------------------------------------------------------------------------------
-def test_the_evaluators_mpc_fills_the_latent_with_the_action_it_took():
+def _latent_mpc(model, env, planner):
+    return ev.LatentMPC(model, planner, RewardObjective(model), env.action_space)
+
+
+def _protocol_mpc(model, env, planner):  # what bench_control and the experiment scripts score
+    return ev.mpc_controller(model, env, planner, "cartpole", cost=RewardObjective(model))
+
+
+def _protocol_goal_mpc(model, env, planner):  # the protocol's latent goal cost
+    return ev.mpc_controller(model, env, planner, "cartpole")
+
+
+@pytest.mark.parametrize("build", [_latent_mpc, _protocol_mpc, _protocol_goal_mpc])
+def test_the_evaluators_mpc_fills_the_latent_with_the_action_it_took(build):
     env = gym.make(CARTPOLE)
     model = _tiny_env_model()
     planner = make_planner("icem", horizon=3, num_samples=16, num_elites=4, iterations=1, seed=0)
-    controller = ev.LatentMPC(model, planner, RewardObjective(model), env.action_space)
-    assert controller.filters
+    controller = build(model, env, planner)
+    assert controller.filters  # not each frame encoded afresh with a zero previous action
     obs, info = env.reset(seed=0)
     controller.reset()
     taken = []

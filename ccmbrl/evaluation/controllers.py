@@ -440,7 +440,8 @@ def mpc_controller(
     :param env: the pixel env
     :param planner: a planner
     :param protocol: the protocol
-    :param latent_fn: ``(obs, info) -> latent``; default: the model's encoder
+    :param latent_fn: ``(obs, info) -> latent``; default: the model's encoder (a recurrent
+        model: its belief, filtered with the actions the controller took)
     :param cost: the objective; default built from the protocol
     :return: the controller
     """
@@ -449,10 +450,13 @@ def mpc_controller(
         return oracle_controller(
             env, protocol, planner, objective="quadratic" if cost is None else cost, oracle=model
         )
-    latent_fn = latent_fn or encoder_latent_fn(model)
+    # the caller's latent_fn only: with None, LatentMPC filters a recurrent model's belief
+    # (its previous action included) instead of encoding each frame afresh
     if cost is not None:
         return LatentMPC(model, planner, cost, env.action_space, latent_fn=latent_fn)
-    z_goal = goal_latent(env, get_task(protocol.base_id).goal(), latent_fn)
+    z_goal = goal_latent(
+        env, get_task(protocol.base_id).goal(), latent_fn or encoder_latent_fn(model)
+    )
     return LatentMPC(
         model,
         planner,
