@@ -104,6 +104,12 @@ def agent_save_load(folder: Path, repeats: int) -> dict[str, float]:
     }
 
 
+def ratio_row(name: str, value: float, baseline: float, limit: float = 2.0) -> dict:
+    """A summary row of ``value / baseline`` against the target ``<= limit``."""
+    return dict(name=name, value=value / baseline, unit="x", target=f"<= {limit:g}",
+                ok=bool(value <= limit * baseline))  # fmt: skip
+
+
 def main() -> None:
     """Run the benchmark and write its JSON."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -196,34 +202,10 @@ def main() -> None:
                 ok=bool(cpu_collect <= TARGET_S),
             ),
             dict(name="collect speedup vs gym chain loop", value=t_naive / t_collect, unit="x"),
-            dict(
-                name="dataset save / raw np.save+fsync",
-                value=t_save / raw_save,
-                unit="x",
-                target="<= 2",
-                ok=bool(t_save <= 2 * raw_save),
-            ),
-            dict(
-                name="verified load / raw np.load",
-                value=t_load / raw_load,
-                unit="x",
-                target="<= 2",
-                ok=bool(t_load <= 2 * raw_load),
-            ),
-            dict(
-                name="agent zip save / SB3 save_to_zip_file",
-                value=a_save / r_save,
-                unit="x",
-                target="<= 2",
-                ok=bool(a_save <= 2 * r_save),
-            ),
-            dict(
-                name="agent zip read / SB3 load_from_zip_file",
-                value=a_read / r_load,
-                unit="x",
-                target="<= 2",
-                ok=bool(a_read <= 2 * r_load),
-            ),
+            ratio_row("dataset save / raw np.save+fsync", t_save, raw_save),
+            ratio_row("verified load / raw np.load", t_load, raw_load),
+            ratio_row("agent zip save / SB3 save_to_zip_file", a_save, r_save),
+            ratio_row("agent zip read / SB3 load_from_zip_file", a_read, r_load),
             dict(name="agent load (rebuilt) / load_from_zip_file", value=a_load / r_load, unit="x"),
         ],  # fmt: skip
     }
