@@ -629,6 +629,13 @@ class MPCAgent(BaseAlgorithm):
                     )
                 actions = self._explorer.sample()
             else:
+                controller = self.policy.controller
+                prev = getattr(self, "_last_prev_actions", None)
+                if controller.recurrent and controller.belief is None and prev is not None:
+                    # the episodes are under way (random steps, or a refit, came before): the
+                    # belief starts from the action last taken, not from zeros; the rows whose
+                    # episode starts now are reset to zeros by predict's episode_start
+                    controller.take_over(prev)
                 actions, _ = self.predict(
                     self._last_obs, episode_start=self._last_episode_starts, deterministic=False
                 )

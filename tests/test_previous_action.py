@@ -218,6 +218,37 @@ def test_the_agents_replay_buffer_holds_the_action_before_each_step(tmp_path):
     assert np.array_equal(resumed._last_prev_actions, agent._last_prev_actions)
 
 
+def test_the_first_planned_step_mid_episode_starts_from_the_last_random_action():
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    seen = {}
+
+    class Watch(BaseCallback):
+        def _on_step(self) -> bool:
+            t = self.model.num_timesteps
+            seen[t] = int(np.asarray(self.locals["actions"]).reshape(-1)[0])
+            if t == 21:  # the first planned step (learning_starts=20), step 9 of episode 2
+                belief = self.model.policy.controller.belief
+                seen["belief_action"] = belief[0, self.model.world_model.frame_latent_dim :]
+            return True
+
+    agent = _agent()
+    agent.learn(22, callback=Watch())
+    # the belief it planned from holds the random action taken before its observation
+    assert torch.equal(seen["belief_action"], torch.eye(2)[seen[20]])
+
+
+def test_take_over_needs_one_model_space_action_per_env():
+    model = _tiny_env_model()
+    ctl = MPCController(model, make_planner("cem", horizon=2, seed=0), gym.spaces.Discrete(2))
+    with pytest.raises(ValueError, match=r"\(B, 2\)"):
+        ctl.take_over(np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="finite"):
+        ctl.take_over(np.full((1, 2), np.nan))
+    ctl.take_over(np.eye(2)[[1]])
+    assert ctl.belief is not None
+
+
 def test_a_buffer_seeded_without_prev_action_is_refused_by_the_model_that_reads_it():
     ds = collect(CARTPOLE, 30, seed=0)
     bare = TransitionDataset.from_tensors(

@@ -316,6 +316,28 @@ class MPCController:
             self._previous_action = self.model_env.to_model(actions).reshape(len(actions), -1)
         return actions
 
+    def take_over(self, previous_action: Any) -> None:
+        """Start every row's belief afresh (``model.init_belief``) at the next :meth:`act`, as
+        after a full :meth:`reset`, but with ``previous_action`` in place of zeros: for episodes
+        already under way when the controller takes over (``MPCAgent``'s first planned step
+        after its random ones, or after a refit). No effect for a stateless model.
+
+        :param previous_action: model-space actions ``(B, m)`` taken before the next
+            observations
+        """
+        if not self.recurrent:
+            return
+        prev = torch.as_tensor(np.asarray(previous_action), dtype=torch.float32)
+        m = self.model_env.actions.dim
+        if prev.dim() != 2 or prev.shape[1] != m or not torch.isfinite(prev).all():
+            raise ValueError(
+                f"previous_action of shape {tuple(prev.shape)} must be finite model-space actions "
+                f"(B, {m}), one row per env: pass e.g. to_model_action(space, actions)"
+            )
+        self._belief = self.model.init_belief(len(prev))
+        self._previous_action = prev.to(self.model_env.device)
+        self._restart = None
+
     def reset(self, mask: Any = None) -> None:
         """Forget warm starts: every row (and re-seed the optimiser), or the rows in ``mask``.
 
