@@ -7,7 +7,8 @@ learned return); ``SECTION.FIELD=VALUE`` settings change it (``planner.seed=1``,
 Gymnasium's own starts). ``--velocity-gain K`` filters a previous-action model's belief with a
 steady-state gain on the velocity half of its frame latent, ``z ← ẑ + K (z_obs − ẑ)`` with ``ẑ``
 the dynamics' prediction from the last belief (``K = 1``: the frames alone, the model's own
-``update``). ``--trace N`` prints the first ``N`` steps of the first Gymnasium episode: the true
+``update``); ``--start-mean`` gives an episode's first step the mean one-hot previous action
+instead of zeros. ``--trace N`` prints the first ``N`` steps of the first Gymnasium episode: the true
 state against a quadratic probe of the belief (fitted on 3,000 held-out transitions).
 
 python benchmarks/experiments/score_saved.py --model m.pt planner.seed=1
@@ -31,10 +32,11 @@ SPEC = xp.ExperimentSpec(
 )
 
 
-def velocity_gain_filter(model: WorldModel, gain: float) -> None:
+def velocity_gain_filter(model: WorldModel, gain: float, start_mean: bool = False) -> None:
     """Make ``model.update`` a steady-state filter with ``gain`` on the velocity half of the
     frame latent (the position half is read from the frames); the belief carries a flag for
-    "has seen a frame", so an episode's first frame is encoded alone."""
+    "has seen a frame", so an episode's first frame is encoded alone (with ``start_mean``, with
+    the mean of the one-hot actions in place of the zeros an episode starts with)."""
     n, f = model.latent_dim, model.frame_latent_dim
     k = torch.cat([torch.ones(f // 2), torch.full((f - f // 2,), float(gain))])
 
@@ -43,9 +45,12 @@ def velocity_gain_filter(model: WorldModel, gain: float) -> None:
 
     def update(self, belief, obs, action):
         action = torch.as_tensor(action, dtype=torch.float32).reshape(len(belief), -1)
+        fresh = belief[:, -1:] == 0
+        if start_mean:
+            unknown = fresh & (action.abs().sum(-1, keepdim=True) == 0)
+            action = torch.where(unknown, torch.full_like(action, 1 / action.shape[-1]), action)
         z_obs = self._frames_latent(obs)
         z_pred = self.transition(belief[:, :n], action)[:, :f]
-        fresh = belief[:, -1:] == 0
         z = torch.where(fresh, z_obs, z_pred + k * (z_obs - z_pred))
         return torch.cat([z, action, torch.ones(len(z), 1)], -1)
 
@@ -103,15 +108,18 @@ def main() -> None:
     parser.add_argument("--model", required=True, help="a model saved with WorldModel.save")
     parser.add_argument("--velocity-gain", type=float, default=None,
                         help="steady-state filter gain on the velocity (previous-action models)")  # fmt: skip
+    parser.add_argument("--start-mean", action="store_true",
+                        help="an episode's first previous action: the mean one-hot, not zeros")  # fmt: skip
     parser.add_argument("--trace", type=int, default=0, help="trace this many steps (0: none)")
     torch.set_num_threads(1)
     spec, args = xp.spec_from_argv(parser)
     env = xp.make_env(spec)
     model = WorldModel.load(args.model).eval()
-    if args.velocity_gain is not None:
+    if args.velocity_gain is not None or args.start_mean:
         if not getattr(model, "previous_action", False):
-            parser.error("--velocity-gain filters a FrameAE(previous_action=True): pass one")
-        velocity_gain_filter(model, args.velocity_gain)
+            parser.error("--velocity-gain and --start-mean need a FrameAE(previous_action=True)")
+        gain = 1.0 if args.velocity_gain is None else args.velocity_gain
+        velocity_gain_filter(model, gain, args.start_mean)
     r = xp.score(spec, model, env)
     key = "time_in_goal" if "time_in_goal" in r else "return"
     per = r.get("time_in_goal_per_start", r.get("return_per_start"))
