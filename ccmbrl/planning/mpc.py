@@ -317,10 +317,11 @@ class MPCController:
         return actions
 
     def take_over(self, previous_action: Any) -> None:
-        """Start every row's belief afresh (``model.init_belief``) at the next :meth:`act`, as
-        after a full :meth:`reset`, but with ``previous_action`` in place of zeros: for episodes
-        already under way when the controller takes over (``MPCAgent``'s first planned step
-        after its random ones, or after a refit). No effect for a stateless model.
+        """Start every row's belief afresh (``model.init_belief``) at the next :meth:`act`, with
+        ``previous_action`` in place of the zeros of an episode's start (warm starts are kept):
+        for episodes already under way when the controller takes over (``MPCAgent``'s first
+        planned step after its random ones, or whenever its belief was cleared). No effect for
+        a stateless model.
 
         :param previous_action: model-space actions ``(B, m)`` taken before the next
             observations
