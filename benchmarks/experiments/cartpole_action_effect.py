@@ -20,6 +20,7 @@ import torch
 
 from ccmbrl import experiment as xp
 from ccmbrl.envs import reset_to_state
+from ccmbrl.evaluation import probe_features
 from ccmbrl.models import WorldModel
 from ccmbrl.planning.model_env import LatentModelEnv
 
@@ -38,22 +39,20 @@ env = gym.make(spec.env.id, **spec.env.kwargs)
 held = xp.make_dataset(spec.override("data.n=2000", "data.seed=1"), env)
 
 
-def features(z: np.ndarray) -> np.ndarray:
-    return np.c_[z, np.einsum("ni,nj->nij", z, z).reshape(len(z), -1), np.ones(len(z))]
-
-
 with torch.no_grad():
     zh = model.encode(torch.as_tensor(held.obs)).mean.double().numpy()
 theta_h = np.asarray(held.state)[:, 2]
 half = len(zh) // 2
-coef, *_ = np.linalg.lstsq(features(zh[:half]), theta_h[:half], rcond=None)
+coef, *_ = np.linalg.lstsq(probe_features(zh[:half]), theta_h[:half], rcond=None)
 
 
 def r2(pred: np.ndarray, true: np.ndarray) -> float:
     return float(1 - ((pred - true) ** 2).mean() / true.var())
 
 
-print(f"probe R² of θ on held-out codes: {r2(features(zh[half:]) @ coef, theta_h[half:]):.3f}")
+print(
+    f"probe R² of θ on held-out codes: {r2(probe_features(zh[half:]) @ coef, theta_h[half:]):.3f}"
+)
 rng = np.random.default_rng(args.seed)
 latent_env = LatentModelEnv(model, env.action_space)
 
@@ -83,7 +82,7 @@ for i in range(args.starts):
         with torch.no_grad():
             a = latent_env.to_model(np.full(args.k, push))
             zk = latent_env.rollout(z0, a[None, None])[0, 0, -1]
-        pred[push].append(float((features(zk[None].double().numpy()) @ coef)[0]))
+        pred[push].append(float((probe_features(zk[None].double().numpy()) @ coef)[0]))
         z_pred[push].append(zk)
 P = {p: np.array(v) for p, v in pred.items()}
 T = {p: np.array(v) for p, v in true.items()}

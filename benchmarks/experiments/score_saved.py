@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from ccmbrl import experiment as xp
+from ccmbrl.evaluation import probe_features
 from ccmbrl.models import WorldModel
 from ccmbrl.planning.model_env import LatentModelEnv
 
@@ -65,11 +66,6 @@ def velocity_gain_filter(model: WorldModel, gain: float, start_mean: bool = Fals
         setattr(model, name, types.MethodType(fn, model))
 
 
-def features(z: np.ndarray) -> np.ndarray:
-    """Quadratic features of latents, as the probes use."""
-    return np.c_[z, np.einsum("ni,nj->nij", z, z).reshape(len(z), -1), np.ones(len(z))]
-
-
 def trace(spec: xp.ExperimentSpec, model: WorldModel, env, steps: int) -> None:
     """Print the true state and a probe of the model's belief along the first episode."""
     held = xp.make_dataset(spec.override("data.n=3000", "data.seed=1"), env)
@@ -80,8 +76,8 @@ def trace(spec: xp.ExperimentSpec, model: WorldModel, env, steps: int) -> None:
         z = model.update(model.init_belief(len(obs_h)), obs_h, prev)
         z = model.belief_latent(z).double().numpy()
     states = np.asarray(held.state)
-    coef, *_ = np.linalg.lstsq(features(z), states, rcond=None)
-    r2 = 1 - ((features(z) @ coef - states) ** 2).mean(0) / states.var(0)
+    coef, *_ = np.linalg.lstsq(probe_features(z), states, rcond=None)
+    r2 = 1 - ((probe_features(z) @ coef - states) ** 2).mean(0) / states.var(0)
     print("probe R² (in sample):", np.round(r2, 3).tolist())
     controller = xp.make_controller(spec.override("protocol.name=episodes"), model, env)
     controller.reset(0)
@@ -90,7 +86,7 @@ def trace(spec: xp.ExperimentSpec, model: WorldModel, env, steps: int) -> None:
     for t in range(steps):
         with torch.no_grad():
             belief = model.update(belief, torch.as_tensor(obs)[None], action)
-            p = features(model.belief_latent(belief).double().numpy()) @ coef
+            p = probe_features(model.belief_latent(belief).double().numpy()) @ coef
         a = controller.act(obs, info)
         s = info["state"]
         print(f"t {t:3d}  x {s[0]:+.2f}  ẋ {s[1]:+.2f} ({p[0, 1]:+.2f})  θ {np.degrees(s[2]):+6.1f}° "

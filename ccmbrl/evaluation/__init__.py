@@ -51,7 +51,7 @@ from ccmbrl.evaluation.diagnostics import (
     true_trajectory,
 )
 from ccmbrl.evaluation.figures import prediction_strip, save_figure
-from ccmbrl.evaluation.probes import ProbeCallback, kstep_errors, probe_r2
+from ccmbrl.evaluation.probes import ProbeCallback, kstep_errors, probe_features, probe_r2
 from ccmbrl.evaluation.protocols import (
     PROTOCOLS,
     Protocol,
@@ -67,6 +67,7 @@ __all__ = [
     "ProbeCallback",
     "encode_means",
     "kstep_errors",
+    "probe_features",
     "probe_r2",
     "PROTOCOLS",
     "Controller",

@@ -28,6 +28,20 @@ def _latents(model: WorldModel, obs: torch.Tensor, batch: int = 1024) -> np.ndar
     return torch.cat(zs).double().cpu().numpy()
 
 
+def probe_features(z: np.ndarray, quadratic: bool = True) -> np.ndarray:
+    """The features a probe regresses the true state on: the latents, with ``quadratic`` their
+    pairwise products, and a constant.
+
+    :param z: latents ``(N, n)``
+    :param quadratic: add the pairwise products
+    :return: features ``(N, n + n² + 1)`` (``(N, n + 1)`` without ``quadratic``)
+    """
+    z = np.asarray(z)
+    if quadratic:
+        z = np.concatenate([z, (z[:, :, None] * z[:, None, :]).reshape(len(z), -1)], 1)
+    return np.concatenate([z, np.ones((len(z), 1), dtype=z.dtype)], 1)
+
+
 def probe_r2(
     model: WorldModel,
     dataset: Any,
@@ -57,10 +71,7 @@ def probe_r2(
     base = base_env_id(
         base_id or (getattr(dataset, "meta", None) or {}).get("base_env_id"), default=None
     )
-    z = _latents(model, torch.as_tensor(dataset.obs[:n]))
-    if quadratic:
-        z = np.concatenate([z, (z[:, :, None] * z[:, None, :]).reshape(n, -1)], 1)
-    X = np.concatenate([z, np.ones((n, 1))], 1)
+    X = probe_features(_latents(model, torch.as_tensor(dataset.obs[:n])), quadratic)
     states = np.asarray(states[:n])
     Y = state_features(states, base)
     half = n // 2
