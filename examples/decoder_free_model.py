@@ -204,7 +204,7 @@ def main() -> None:
     print(
         f"swing-up ({args.starts} starts x {args.steps} steps, dt 0.1): time in goal "
         f"{res['time_in_goal']:.3f}, return {res['return']:.1f}, {ms:.1f} ms/action "
-        f"(reference: oracle 0.642, FrameAE 0.538, E2C 0.000; physical limit 0.658)"
+        "(the other models' figures and the physical limit: docs/results.md)"
     )
     env.close()
 

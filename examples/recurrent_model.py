@@ -205,7 +205,7 @@ def main() -> None:
     print(
         f"swing-up ({args.starts} starts x {args.steps} steps, dt 0.1, belief carried): time in "
         f"goal {res['time_in_goal']:.3f}, return {res['return']:.1f}, {ms:.1f} ms/action "
-        "(reference: FrameAE 0.538, decoder-free 0.184, E2C 0.000; physical limit 0.658)"
+        "(the other models' figures and the physical limit: docs/results.md)"
     )
     env.close()
 
