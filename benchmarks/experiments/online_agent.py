@@ -13,6 +13,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
 
 import ccmbrl  # noqa: F401  (registers the ccmbrl/ ids)
 from ccmbrl.agents import MPCAgent
@@ -40,7 +41,7 @@ tl = time.perf_counter() - t
 if args.save:
     agent.save(args.save)
     agent.save_replay_buffer(args.save.removesuffix(".zip") + "_buffer")
-ev_env = gym.make(env_id)
+ev_env = Monitor(gym.make(env_id))  # evaluate_policy reads the episodes from the Monitor
 ev_env.reset(seed=123)
 t = time.perf_counter()
 returns, _ = evaluate_policy(

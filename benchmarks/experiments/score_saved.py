@@ -8,7 +8,9 @@ Gymnasium's own starts). ``--velocity-gain K`` filters a previous-action model's
 steady-state gain on the velocity half of its frame latent, ``z ← ẑ + K (z_obs − ẑ)`` with ``ẑ``
 the dynamics' prediction from the last belief (``K = 1``: the frames alone, the model's own
 ``update``); ``--start-mean`` gives an episode's first step the mean one-hot previous action
-instead of zeros. ``--trace N`` prints the first ``N`` steps of the first Gymnasium episode: the true
+instead of zeros. ``--goal-weight W`` plans on the learned return plus ``W`` times a latent goal
+cost on the frame part of the latent (``QuadraticCost`` around the goal image's code; the
+protocol's quadratic objective alone is ``protocol.objective=quadratic``). ``--trace N`` prints the first ``N`` steps of the first Gymnasium episode: the true
 state against a quadratic probe of the belief (fitted on 3,000 held-out transitions).
 
 python benchmarks/experiments/score_saved.py --model m.pt planner.seed=1
@@ -20,10 +22,14 @@ import types
 import numpy as np
 import torch
 
+from ccmbrl import evaluation as ev
 from ccmbrl import experiment as xp
+from ccmbrl.envs import base_env_id
 from ccmbrl.evaluation import probe_features
 from ccmbrl.models import WorldModel
+from ccmbrl.planning import QuadraticCost, RewardObjective
 from ccmbrl.planning.model_env import LatentModelEnv
+from ccmbrl.tasks import get_task
 
 SPEC = xp.ExperimentSpec(
     env=xp.EnvSpec("ccmbrl/PixelCartPole-v1"),
@@ -66,6 +72,23 @@ def velocity_gain_filter(model: WorldModel, gain: float, start_mean: bool = Fals
         setattr(model, name, types.MethodType(fn, model))
 
 
+class ReturnAndGoal:
+    """Minus the learned return plus ``weight`` times the squared distance of the frame part of
+    the latent (its positions and velocities, not the previous action) to the goal image's."""
+
+    needs_start = True
+
+    def __init__(self, model: WorldModel, env, weight: float) -> None:
+        n, f = model.latent_dim, model.frame_latent_dim
+        goal = ev.goal_latent(env, get_task(base_env_id(env)).goal(), ev.encoder_latent_fn(model))
+        z_goal, q = torch.zeros(n), torch.zeros(n)
+        z_goal[:f], q[:f] = goal[0, :f], weight
+        self.ret, self.goal = RewardObjective(model), QuadraticCost(z_goal, Q=q, R=0.0)
+
+    def __call__(self, z_seq, a_seq, start=None):
+        return self.ret(z_seq, a_seq, start=start) + self.goal(z_seq, a_seq)
+
+
 def trace(spec: xp.ExperimentSpec, model: WorldModel, env, steps: int) -> None:
     """Print the true state and a probe of the model's belief along the first episode."""
     held = xp.make_dataset(spec.override("data.n=3000", "data.seed=1"), env)
@@ -106,6 +129,8 @@ def main() -> None:
                         help="steady-state filter gain on the velocity (previous-action models)")  # fmt: skip
     parser.add_argument("--start-mean", action="store_true",
                         help="an episode's first previous action: the mean one-hot, not zeros")  # fmt: skip
+    parser.add_argument("--goal-weight", type=float, default=0.0,
+                        help="add this weight times a latent goal cost to the learned return")  # fmt: skip
     parser.add_argument("--trace", type=int, default=0, help="trace this many steps (0: none)")
     torch.set_num_threads(1)
     spec, args = xp.spec_from_argv(parser)
@@ -116,11 +141,22 @@ def main() -> None:
             parser.error("--velocity-gain and --start-mean need a FrameAE(previous_action=True)")
         gain = 1.0 if args.velocity_gain is None else args.velocity_gain
         velocity_gain_filter(model, gain, args.start_mean)
-    r = xp.score(spec, model, env)
+    if args.goal_weight:
+        planner = xp.build_planner(spec, env)
+        objective = ReturnAndGoal(model, env, args.goal_weight)
+        r = xp.evaluate(spec, ev.LatentMPC(model, planner, objective, env.action_space), env)
+    else:
+        r = xp.score(spec, model, env)
     key = "time_in_goal" if "time_in_goal" in r else "return"
     per = r.get("time_in_goal_per_start", r.get("return_per_start"))
-    print(f"{args.model} {args.settings} gain {args.velocity_gain}: {key} {r[key]:.3f} "
-          f"(per start {np.round(per, 2).tolist()}), {r['ms_per_action']:.1f} ms/action")  # fmt: skip
+    # the run's seed (seeds=[S]) seeds the starts and, unless planner.seed is set, the planner:
+    # a figure from cartpole_sampler.py 'seeds=[1]' is on other starts than this default's
+    starts = spec.seed if spec.protocol.seed is None else spec.protocol.seed
+    planner_seed = spec.seed if spec.planner.seed is None else spec.planner.seed
+    print(f"{args.model} {args.settings} gain {args.velocity_gain} goal weight "
+          f"{args.goal_weight} (starts seed {starts}, planner seed {planner_seed}): {key} "
+          f"{r[key]:.3f} (per start {np.round(per, 2).tolist()}), "
+          f"{r.get('ms_per_action', float('nan')):.1f} ms/action")  # fmt: skip
     if args.trace:
         trace(spec, model, env, args.trace)
 
