@@ -64,6 +64,8 @@ def check_arguments(
     cost_Q: Any = 1.0,
     cost_R: Any = 0.01,
     refit_growth: Any = 1.0,
+    terminal_value: Any = False,
+    value_steps: Any = 2_000,
 ) -> None:
     """Refuse ``MPCAgent`` arguments out of range, with the fix in the message.
 
@@ -85,7 +87,11 @@ def check_arguments(
     :param cost_R: action weight of the quadratic cost (finite, positive semi-definite)
     :param refit_growth: growth of the replay buffer between refits of the recipe's main stage
         (a finite number >= 1.0)
+    :param terminal_value: whether to learn and plan with a terminal value (a bool)
+    :param value_steps: the value's gradient steps per refit (an integer >= 1)
     """
+    if not isinstance(terminal_value, (bool, np.bool_)):
+        raise ValueError(f"terminal_value={terminal_value!r} must be True or False")
     check_beta(beta)
     check_cost_weight(cost_Q, "cost_Q")
     check_cost_weight(cost_R, "cost_R")
@@ -115,6 +121,7 @@ def check_arguments(
         ("n_epochs", 1 if n_epochs is None else n_epochs, 1),
         ("batch_size", 1 if batch_size is None else batch_size, 1),
         ("buffer_size", buffer_size, 1),
+        ("value_steps", value_steps, 1),
     ):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
             raise ValueError(f"{name}={value!r} must be an integer >= {low}")

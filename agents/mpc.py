@@ -49,7 +49,7 @@ from ccmbrl.agents.policy import MPCPolicy
 from ccmbrl.data import TransitionDataset
 from ccmbrl.models import MODELS, default_model_name, space_action_dim, to_model_action
 from ccmbrl.models.base import WorldModel
-from ccmbrl.planning import DEFAULT_HORIZON
+from ccmbrl.planning import DEFAULT_HORIZON, fit_value
 from ccmbrl.recipes import train_model
 from ccmbrl.tasks import TASKS
 from ccmbrl.training import check_dataset_env
@@ -74,6 +74,8 @@ CONSTRUCTOR_ATTRIBUTES = {
     "exploration_beta": "exploration_beta",
     "train_freq": "train_freq",
     "refit_growth": "refit_growth",
+    "terminal_value": "terminal_value",
+    "value_steps": "value_steps",
     "n_epochs": "n_epochs",
     "batch_size": "batch_size",
     "buffer_size": "buffer_size",
@@ -189,6 +191,11 @@ class MPCAgent(BaseAlgorithm):
         quadratic. The first fit always runs every stage; for a one-stage model a refit whose
         main stage is not due fits nothing (logged as ``train/main_stage_refit`` 0, not counted
         in ``train/n_updates``)
+    :param terminal_value: also learn a value of the latent (:func:`ccmbrl.planning.fit_value`,
+        on the replay buffer after every refit) and plan on the predicted return plus the value
+        of each plan's last latent, so that a reward further away than the horizon counts
+        (Acrobot, the mountain cars; docs/why-control.md §7); needs the ``"return"`` objective
+    :param value_steps: gradient steps of the value per refit (it continues its weights)
     :param n_epochs: epochs over the replay buffer per refit; ``None``: the model's recipe
     :param batch_size: minibatch size of ``fit``; ``None``: the model's recipe
     :param buffer_size: replay buffer capacity in transitions (memory-mapped on disk)
@@ -224,6 +231,8 @@ class MPCAgent(BaseAlgorithm):
         exploration_beta: float = 1.0,
         train_freq: int = 200,
         refit_growth: float = 1.0,
+        terminal_value: bool = False,
+        value_steps: int = 2_000,
         n_epochs: int | None = None,
         batch_size: int | None = None,
         buffer_size: int = 100_000,
@@ -263,6 +272,8 @@ class MPCAgent(BaseAlgorithm):
             cost_Q=cost_Q,
             cost_R=cost_R,
             refit_growth=refit_growth,
+            terminal_value=terminal_value,
+            value_steps=value_steps,
         )
         if tensorboard_log is not None:
             self.tensorboard_log = os.fspath(tensorboard_log)  # a str: the zip stores it as JSON
@@ -285,6 +296,8 @@ class MPCAgent(BaseAlgorithm):
         self._explorer: ColoredActionSampler | None = None
         self.train_freq = int(train_freq)
         self.refit_growth = float(refit_growth)
+        self.terminal_value = bool(terminal_value)
+        self.value_steps = int(value_steps)
         self.n_epochs = None if n_epochs is None else int(n_epochs)
         self.batch_size = None if batch_size is None else int(batch_size)
         self.buffer_size = int(buffer_size)
@@ -352,6 +365,7 @@ class MPCAgent(BaseAlgorithm):
             goal_obs=self.goal_obs,
             seed=self.seed,
             objective=self.objective,
+            terminal_value=self.terminal_value,
         )
         self.policy = self.policy.to(self.device)
         self.policy.check_can_plan()
@@ -503,6 +517,18 @@ class MPCAgent(BaseAlgorithm):
             logger=self.logger,
         )
         self.policy.set_training_mode(False)
+        if self.policy.value is not None:  # on the codes of the model as it is now
+            _, info = fit_value(
+                model,
+                dataset,
+                steps=self.value_steps,
+                seed=None if self.seed is None else self.seed + self._n_updates,
+                value=self.policy.value,
+            )
+            for key, x in info.items():  # train/value_td_loss, train/value_mean, …
+                self.logger.record(
+                    "train/" + (key if key.startswith("value_") else "value_" + key), x
+                )
         # a refit of the later stages only keeps the main stage's last loss
         self._last_fit_losses = {**self._last_fit_losses, **last_losses(history)}
         self._n_updates += 1

@@ -19,6 +19,8 @@ from ccmbrl.models.base import WorldModel, space_action_dim
 from ccmbrl.planning import (
     DEFAULT_HORIZON,
     OBJECTIVES,
+    LatentValue,
+    ModelActionSpace,
     MPCController,
     QuadraticCost,
     RewardObjective,
@@ -75,6 +77,9 @@ class MPCPolicy(BasePolicy):
         (:class:`~ccmbrl.planning.RewardObjective`); ``"quadratic"``: the paper's latent
         ``|z − z_g|²`` cost around the goal observation's latent; ``"auto"``: ``"return"`` when
         the model has a reward head, else ``"quadratic"``
+    :param terminal_value: plan on the return plus a learned value of the last latent
+        (:attr:`value`, a :class:`~ccmbrl.planning.LatentValue`, saved in ``policy.pth``; worth
+        0 until ``MPCAgent.train`` fits it); needs the ``"return"`` objective
     """
 
     def __init__(
@@ -92,6 +97,7 @@ class MPCPolicy(BasePolicy):
         goal_obs: np.ndarray | None = None,
         seed: int | None = None,
         objective: str = "auto",
+        terminal_value: bool = False,
     ) -> None:
         super().__init__(observation_space, action_space, normalize_images=False)
         if not isinstance(world_model, WorldModel):
@@ -123,7 +129,22 @@ class MPCPolicy(BasePolicy):
                 f"objective={objective!r} must be one of {OBJECTIVES} (the policy saves its "
                 "objective by name)"
             )
-        resolve_objective(world_model, objective)  # fails here, before anything is built
+        resolved = resolve_objective(world_model, objective)  # fails here, before anything else
+        if not isinstance(terminal_value, bool):
+            raise TypeError(f"terminal_value={terminal_value!r} must be True or False")
+        if terminal_value and resolved != "return":
+            raise ValueError(
+                f"terminal_value=True adds a learned value to the 'return' objective, but the "
+                f"objective is {resolved!r}: use objective='return' with a reward-head model "
+                "(e.g. FrameAE or MLP), or terminal_value=False"
+            )
+        self.terminal_value = terminal_value
+        #: the learned value of a plan's last latent (``terminal_value=True``), else ``None``
+        self.value = (
+            LatentValue(world_model.latent_dim, ModelActionSpace.of(action_space))
+            if terminal_value
+            else None
+        )
         self.world_model = world_model
         self.objective = objective
         self.planner_name = str(planner)
@@ -154,6 +175,7 @@ class MPCPolicy(BasePolicy):
             goal_latent=self._goal_latent,
             cost_Q=cost_Q,
             cost_R=cost_R,
+            terminal_value=self.value,
         )
 
     # -- planner and cost ----------------------------------------------------------------------
@@ -358,6 +380,7 @@ class MPCPolicy(BasePolicy):
             cost_R=self.cost_R,
             seed=self.seed,
             objective=self.objective,
+            terminal_value=self.terminal_value,
             world_model=self.world_model,
         )
         return data

@@ -31,9 +31,14 @@ plus the pixel model's *gain fraction* ``(pixel − random) / (state − random)
 probe of its latent. ``--frame-ae-kwargs '{"blur": 0}'`` varies the pixel model. Without the
 pendulum or cart-pole, the JSON goes to ``control_<envs>.json``.
 
-    .venv/bin/python benchmarks/bench_control.py [--quick] [--no-e2c] [--seed 0]
+``--value`` scores every learned row a second time, as "… + value", with a terminal value fitted
+on the same data (:func:`ccmbrl.planning.fit_value`, ``ValueSpec()``) added to its objective;
+``--horizon H`` plans every row at ``H`` steps.
+
+    .venv/bin/python benchmarks/bench_control.py [--quick] [--no-e2c] [--seed 0] [--value]
     .venv/bin/python benchmarks/bench_control.py --envs acrobot,mountaincar-continuous \
-        [--transitions 15000] [--episodes 5] [--frame-ae-kwargs JSON] [--env-kwargs JSON]
+        [--transitions 15000] [--episodes 5] [--frame-ae-kwargs JSON] [--env-kwargs JSON] \
+        [--horizon H] [--value]
 """
 
 from __future__ import annotations
@@ -73,6 +78,11 @@ EPISODE_ENVS = {
 }
 
 
+def value_spec(args):
+    """The terminal value of ``--value`` (``--value-kwargs`` over ``fit_value``'s defaults)."""
+    return xp.ValueSpec(steps=200 if args.quick else 20_000, kwargs=args.value_kwargs)
+
+
 def base_spec(env_id, protocol, n_data, steps, n_starts, args, *, dt=None, horizon=None):
     """The spec every row of one table shares: the env, the data, the planner and the protocol
     (planner and start states at seed 0, the data and models at ``--seed``)."""
@@ -85,26 +95,41 @@ def base_spec(env_id, protocol, n_data, steps, n_starts, args, *, dt=None, horiz
     )
 
 
-def learned_row(spec, env, ds, **model):
-    """Build, train and score one model of the table on its dataset; returns its score row."""
+def learned_row(spec, env, ds, *, value=False, **model):
+    """Build, train and score one model of the table on its dataset; returns its score row
+    and the model. With ``value``, the row is scored a second time with a terminal value fitted
+    on the same data (``spec.value``, default ``ValueSpec()``), under ``row["with_value"]``."""
     spec = spec.replace(model=model)
     m = xp.build_model(spec, env)
     train_s = 0.0
     if spec.model.name not in (xp.ORACLE, xp.RANDOM):  # nothing to train (nor to import for it)
         t = time.perf_counter()
-        xp.train(spec, m, xp.model_dataset(spec, ds, env))
+        data = xp.model_dataset(spec, ds, env)
+        xp.train(spec, m, data)
         train_s = time.perf_counter() - t
     if m is not None:
         m.eval()
     row = xp.score(spec, m, env)
     row.update(train_s=train_s, ms_per_step=row["ms_per_action"])
+    if value and spec.model.name not in (xp.ORACLE, xp.RANDOM):
+        vspec = spec if spec.value is not None else spec.replace(value=xp.ValueSpec())
+        t = time.perf_counter()
+        v, info = xp.fit_terminal_value(vspec, m, data)
+        value_s = time.perf_counter() - t
+        vrow = xp.score(vspec, m, env, terminal_value=v)
+        vrow.update(train_s=train_s + value_s, value_s=value_s, value_fit=info,
+                    ms_per_step=vrow["ms_per_action"],
+                    value_spec=vspec.value.to_dict())  # fmt: skip
+        row["with_value"] = vrow
     return row, m
 
 
 def run_task(env_id, dt, n_data, steps, n_starts, args):
     """The rows of one protocol table, scored on the protocol the env's record names
     (``ccmbrl.evaluation.default_protocol``)."""
-    spec = base_spec(env_id, None, n_data, steps, n_starts, args, dt=dt)
+    spec = base_spec(env_id, None, n_data, steps, n_starts, args, dt=dt, horizon=args.horizon)
+    if args.value:
+        spec = spec.replace(value=value_spec(args))
     env = xp.make_env(spec)
     rows = {}
     rows["StateOracle"], oracle = learned_row(spec, env, None, name=xp.ORACLE)
@@ -113,11 +138,13 @@ def run_task(env_id, dt, n_data, steps, n_starts, args):
     rows["random actions"], _ = learned_row(spec, env, None, name=xp.RANDOM)
     ds = xp.make_dataset(spec, env)
     quick = args.quick
-    rows["MLP (state)"], _ = learned_row(spec, env, ds, name="MLP", observation="state",
-                                         epochs=5 if quick else None)  # fmt: skip
-    rows["FrameAE (pixels)"], _ = learned_row(spec, env, ds, name="FrameAE",
-                                              epochs=1 if quick else None,
-                                              dynamics_epochs=2 if quick else None)  # fmt: skip
+    learned = {"MLP (state)": dict(name="MLP", observation="state", epochs=5 if quick else None),
+               "FrameAE (pixels)": dict(name="FrameAE", epochs=1 if quick else None,
+                                        dynamics_epochs=2 if quick else None)}  # fmt: skip
+    for label, model in learned.items():
+        rows[label], _ = learned_row(spec, env, ds, value=args.value, **model)
+        if "with_value" in rows[label]:
+            rows[label + " + value"] = rows[label].pop("with_value")
     if not args.no_e2c:  # the paper's model on the paper's latent quadratic cost
         e2c = spec.replace(protocol={"objective": "quadratic"})
         rows["E2C (pixels, quadratic)"], _ = learned_row(e2c, env, ds, name="E2C",
@@ -201,17 +228,29 @@ def cartpole_table(args, n_data, steps, n_starts, out):
 # ---------------------------------------------------------------------------------------------
 # Episode-return tables (issue 17): envs without a protocol, from Gymnasium's own starts
 # ---------------------------------------------------------------------------------------------
-def episode_row(label, spec, env, ds, **model):
-    """One row of an episode-return table, with the per-episode returns printed."""
-    row, m = learned_row(spec, env, ds, **model)
-    row["ret"], row["ret_std"], row["returns"] = (
-        row["return"],
-        row["return_std"],
-        row["return_per_start"],
-    )
-    print(f"    {label}: returns {[round(r, 1) for r in row['returns']]}, "
-          f"{row['eval_s']:.0f} s", flush=True)  # fmt: skip
-    return row, m
+def episode_row(label, spec, env, ds, rows, *, value=False, **model):
+    """One row of an episode-return table (and with ``value`` its terminal-value twin, labelled
+    ``label + " + value"``) into ``rows``, with the per-episode returns printed; returns the
+    model."""
+    row, m = learned_row(spec, env, ds, value=value, **model)
+    twin = row.pop("with_value", None)
+    for name, r in ((label, row), (label + " + value", twin)):
+        if r is None:
+            continue
+        r["ret"], r["ret_std"], r["returns"] = r["return"], r["return_std"], r["return_per_start"]
+        fit = r.get("value_fit")
+        extra = (
+            ""
+            if fit is None
+            else (
+                f" (value fit {r['value_s']:.0f} s, V on the data {fit['value_min']:.1f} … "
+                f"{fit['value_max']:.1f})"
+            )
+        )
+        print(f"    {name}: returns {[round(x, 1) for x in r['returns']]}, "
+              f"{r['eval_s']:.0f} s{extra}", flush=True)  # fmt: skip
+        rows[name] = r
+    return m
 
 
 def run_episode_task(key, args):
@@ -238,21 +277,25 @@ def run_episode_task(key, args):
     print(f"\n{base} from pixels ({EPISODE_ENVS[key]}): {n_data} uniform transitions "
           f"(terminal {data_facts['terminated_frac']:.1%}), {n_ep} episodes from Gymnasium's "
           f"starts, {DEFAULT_PLANNER} H = {horizon}", flush=True)  # fmt: skip
+    if args.value:  # a quick smoke run fits a short value
+        spec = spec.replace(value=value_spec(args))
     rows = {}
-    rows["random actions"], _ = episode_row("random actions", spec, env, None, name=xp.RANDOM)
+    episode_row("random actions", spec, env, None, rows, name=xp.RANDOM)
     probe, probe_lin = {}, {}
     quick = dict(epochs=1, dynamics_epochs=2) if args.quick else {}
     if "state" in args.rows:  # on Gymnasium's state observation; the task's known reward if any
-        rows["MLP (state)"], _ = episode_row("MLP (state)", spec, env, ds, name="MLP",
-                                             observation="features",
-                                             epochs=5 if args.quick else None)  # fmt: skip
-        rows["MLP (state)"]["model_kwargs"] = MLP.task_defaults(task)
+        episode_row("MLP (state)", spec, env, ds, rows, value=args.value, name="MLP",
+                    observation="features", epochs=5 if args.quick else None)  # fmt: skip
+        for name in ("MLP (state)", "MLP (state) + value"):
+            if name in rows:
+                rows[name]["model_kwargs"] = MLP.task_defaults(task)
     if "pixel" in args.rows:  # the task's defaults, --frame-ae-kwargs over them
-        rows["FrameAE (pixels)"], fae = episode_row("FrameAE (pixels)", spec, env, ds,
-                                                    name="FrameAE", kwargs=args.frame_ae_kwargs,
-                                                    **quick)  # fmt: skip
-        rows["FrameAE (pixels)"]["model_kwargs"] = {**FrameAE.task_defaults(task),
-                                                    **args.frame_ae_kwargs}  # fmt: skip
+        fae = episode_row("FrameAE (pixels)", spec, env, ds, rows, value=args.value,
+                          name="FrameAE", kwargs=args.frame_ae_kwargs, **quick)  # fmt: skip
+        for name in ("FrameAE (pixels)", "FrameAE (pixels) + value"):
+            if name in rows:
+                rows[name]["model_kwargs"] = {**FrameAE.task_defaults(task),
+                                              **args.frame_ae_kwargs}  # fmt: skip
         # does the latent hold the state? held-out probe on fresh uniform frames
         r2 = xp.probe(fae, xp.make_dataset(spec, env, split="held_out"))
         probe, probe_lin = r2["quadratic"], r2["linear"]
@@ -266,21 +309,28 @@ def episode_table(key, base, horizon, n_ep, data_facts, rows, probe, probe_lin):
     r0, rs, rp = (rows.get(k, nan)["ret"]
                   for k in ("random actions", "MLP (state)", "FrameAE (pixels)"))  # fmt: skip
     gain = (rp - r0) / (rs - r0) if abs(rs - r0) > 1e-9 else float("nan")
-    print(f"  {'model':20s} {'return':>17s}  {'length':>7s}  {'ms/action':>9s}  train")
+    rsv, rpv = (rows.get(k, nan)["ret"]
+                for k in ("MLP (state) + value", "FrameAE (pixels) + value"))  # fmt: skip
+    gain_value = (rpv - r0) / (rsv - r0) if abs(rsv - r0) > 1e-9 else float("nan")
+    print(f"  {'model':26s} {'return':>17s}  {'length':>7s}  {'ms/action':>9s}  train")
     table = []
     for name, r in rows.items():
         table.append(dict(model=name, ret=r["ret"], ret_std=r["ret_std"], returns=r["returns"],
                           lengths=r["lengths"], ms_per_step=r["ms_per_step"],
                           train_s=r["train_s"], eval_s=r["eval_s"],
-                          model_kwargs=r.get("model_kwargs")))  # fmt: skip
-        print(f"  {name:20s} {r['ret']:8.1f} ± {r['ret_std']:6.1f}  {np.mean(r['lengths']):7.0f}"
+                          model_kwargs=r.get("model_kwargs"), value_s=r.get("value_s"),
+                          value_fit=r.get("value_fit")))  # fmt: skip
+        print(f"  {name:26s} {r['ret']:8.1f} ± {r['ret_std']:6.1f}  {np.mean(r['lengths']):7.0f}"
               f"  {r['ms_per_step']:9.1f}  {r['train_s']:5.0f} s")  # fmt: skip
     print(f"  gain fraction (pixel − random) / (state − random): {gain:.3f}")
+    if not np.isnan(rpv) or not np.isnan(rsv):
+        print(f"  the same with a terminal value on both: {gain_value:.3f}")
     if probe:
         print("  FrameAE latent probe R² (quadratic / linear): " + ", ".join(
             f"{k} {probe[k]:.3f} / {probe_lin[k]:.3f}" for k in probe))  # fmt: skip
     result = dict(env_id=EPISODE_ENVS[key], base_id=base, horizon=horizon, episodes=n_ep,
-                  data=data_facts, rows=table, gain_fraction=gain, probe_r2=probe,
+                  data=data_facts, rows=table, gain_fraction=gain,
+                  gain_fraction_value=gain_value, probe_r2=probe,
                   probe_r2_linear=probe_lin)  # fmt: skip
     summary = [dict(name=f"{base} pixels gain fraction", value=gain, unit="",
                     target=f">= {TARGETS['pixel_gain_fraction']}",
@@ -305,13 +355,18 @@ def main() -> None:
     parser.add_argument("--frame-ae-kwargs", type=json.loads, default={},
                         help="FrameAE keyword arguments over the task's, as JSON (episode envs)")
     parser.add_argument("--horizon", type=int, default=None,
-                        help="planning horizon of the episode envs (default: the task's)")
+                        help="planning horizon of every row (default: the task's)")
     parser.add_argument("--env-kwargs", type=json.loads, default={},
                         help="gym.make keyword arguments of every pixel env, as JSON (e.g. "
                              "'{\"frames\": 5}' with --frame-ae-kwargs "
                              "'{\"velocity_frames\": 5}')")
     parser.add_argument("--rows", default="state,pixel",
                         help="learned rows of the episode envs (random actions always run)")
+    parser.add_argument("--value", action="store_true",
+                        help="score every learned row a second time with a terminal value "
+                             "fitted on the same data (ccmbrl.planning.fit_value)")
+    parser.add_argument("--value-kwargs", type=json.loads, default={},
+                        help='fit_value arguments of --value, as JSON (e.g. \'{"head": "max_q"}\')')
     # fmt: on
     args = parser.parse_args()
     envs = [e.strip() for e in args.envs.split(",") if e.strip()]
@@ -321,7 +376,7 @@ def main() -> None:
     args.rows = {r.strip() for r in args.rows.split(",") if r.strip()}
     if args.rows - {"state", "pixel"}:
         parser.error(f"--rows {sorted(args.rows)}: use state, pixel or both")
-    for flag in ("frame_ae_kwargs", "env_kwargs"):
+    for flag in ("frame_ae_kwargs", "env_kwargs", "value_kwargs"):
         if not isinstance(getattr(args, flag), dict):
             name = "--" + flag.replace("_", "-")
             parser.error(f"{name} {getattr(args, flag)!r} must be a JSON object")
@@ -345,12 +400,16 @@ def main() -> None:
         command += f" --envs {','.join(envs)}"
     if args.env_kwargs:
         command += f" --env-kwargs '{json.dumps(args.env_kwargs)}'"
+    if args.horizon:
+        command += f" --horizon {args.horizon}"
+    if args.value:
+        command += " --value"
+    if args.value_kwargs:
+        command += f" --value-kwargs '{json.dumps(args.value_kwargs)}'"
     if any(k in EPISODE_ENVS for k in envs):
         command += f" --transitions {args.transitions} --episodes {args.episodes}"
         if args.frame_ae_kwargs:
             command += f" --frame-ae-kwargs '{json.dumps(args.frame_ae_kwargs)}'"
-        if args.horizon:
-            command += f" --horizon {args.horizon}"
         if args.rows != {"state", "pixel"}:
             command += f" --rows {','.join(sorted(args.rows))}"
     out.update(
@@ -367,8 +426,15 @@ def main() -> None:
     )
     tag += f"_h{args.horizon}" if args.horizon else ""
     tag += "" if args.rows == {"state", "pixel"} else "_" + "_".join(sorted(args.rows))
+    tag += "_value" if args.value else ""
+    tag += "".join(f"_{k}{v}" for k, v in sorted(args.value_kwargs.items())) if args.value else ""
     tag = "".join(c for c in tag if c.isalnum() or c in "_.")  # a file name
-    topic = "control" if protocol_tables else "control_" + "_".join(envs).replace("-", "_") + tag
+    if protocol_tables:  # the default run writes control.json; a variant its own file
+        topic = "control" + (f"_h{args.horizon}" if args.horizon else "")
+        topic += "_value" if args.value else ""
+        topic += "".join(f"_{k}{v}" for k, v in sorted(args.value_kwargs.items()))
+    else:
+        topic = "control_" + "_".join(envs).replace("-", "_") + tag
     print(f"wrote {write_result(topic, out)}")
 
 

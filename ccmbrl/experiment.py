@@ -55,9 +55,11 @@ __all__ = [
     "ModelSpec",
     "PlannerSpec",
     "ProtocolSpec",
+    "ValueSpec",
     "build_model",
     "build_planner",
     "evaluate",
+    "fit_terminal_value",
     "latent_fn",
     "make_controller",
     "make_dataset",
@@ -71,6 +73,7 @@ __all__ = [
     "spec_from_argv",
     "spec_parser",
     "train",
+    "trained_model",
     "variants_from_args",
 ]
 
@@ -297,6 +300,39 @@ class ControllabilitySpec(_Section):
 
 
 @dataclass
+class ValueSpec(_Section):
+    """A learned terminal value for the planner (:func:`ccmbrl.planning.fit_value`): fitted on
+    the training data's transitions after the model is trained, added to the ``"return"``
+    objective at the end of every plan.
+
+    :param discount: the value's discount γ in (0, 1)
+    :param steps: gradient steps of its fit
+    :param kwargs: further ``fit_value`` arguments (``batch_size``, ``lr``, ``tau``, ``hidden``,
+        ``candidates``, …)
+    """
+
+    discount: float = 0.99
+    steps: int = 20_000
+    kwargs: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if (
+            isinstance(self.discount, bool)
+            or not isinstance(self.discount, (int, float))
+            or not (0.0 < float(self.discount) < 1.0)
+        ):
+            raise ValueError(f"value.discount={self.discount!r} must be in (0, 1), e.g. 0.99")
+        _count(self.steps, "value.steps", "20000", none=False)
+        _mapping(self.kwargs, "value.kwargs")
+        self.kwargs = dict(self.kwargs)
+        for key in ("discount", "steps"):
+            if key in self.kwargs:
+                raise ValueError(f"value.kwargs has {key!r}: set value.{key} instead")
+        if "seed" in self.kwargs:
+            raise ValueError("value.kwargs has 'seed': the run's seed seeds the value's fit")
+
+
+@dataclass
 class PlannerSpec(_Section):
     """The planner (:func:`ccmbrl.planning.make_planner`).
 
@@ -369,6 +405,10 @@ class ProtocolSpec(_Section):
         _number(self.state_R, "protocol.state_R", "0.01")
 
 
+#: The spec's sections that may be ``None`` (off).
+_OPTIONAL_SECTIONS = ("controllability", "value")
+
+
 @dataclass
 class ExperimentSpec(_Section):
     """One experiment: env, data, model and recipe, regulariser, planner, protocol, seeds.
@@ -377,6 +417,8 @@ class ExperimentSpec(_Section):
     :param data: the training (and held-out) transitions
     :param model: the world model and its recipe overrides
     :param controllability: the controllability regulariser (``None``: no loss plugin)
+    :param value: a learned terminal value for the planner (``None``: plan on the predicted
+        return within the horizon only)
     :param planner: the planner
     :param protocol: how the controller is scored
     :param seeds: one row per seed: of the data, the model's initialisation and training, and
@@ -389,6 +431,7 @@ class ExperimentSpec(_Section):
     data: DataSpec = field(default_factory=DataSpec)
     model: ModelSpec = field(default_factory=ModelSpec)
     controllability: ControllabilitySpec | None = None
+    value: ValueSpec | None = None
     planner: PlannerSpec = field(default_factory=PlannerSpec)
     protocol: ProtocolSpec = field(default_factory=ProtocolSpec)
     seeds: list[int] = field(default_factory=lambda: [0])
@@ -400,6 +443,7 @@ class ExperimentSpec(_Section):
         "data": DataSpec,
         "model": ModelSpec,
         "controllability": ControllabilitySpec,
+        "value": ValueSpec,
         "planner": PlannerSpec,
         "protocol": ProtocolSpec,
     }
@@ -410,7 +454,7 @@ class ExperimentSpec(_Section):
             if isinstance(value, Mapping):
                 setattr(self, key, section.from_dict(value, key))
             elif not isinstance(value, section) and not (
-                value is None and key == "controllability"
+                value is None and key in _OPTIONAL_SECTIONS
             ):
                 raise ValueError(f"{key}={value!r} must be a {section.__name__} (or its dict)")
         seeds = [self.seeds] if isinstance(self.seeds, (int, np.integer)) else self.seeds
@@ -473,7 +517,7 @@ class ExperimentSpec(_Section):
                 if part not in node:
                     raise ValueError(f"unknown key {part!r} in {item!r}: the known keys are "
                                      f"{list(node)}")  # fmt: skip
-                if node[part] is None:  # an unset optional section (controllability)
+                if node[part] is None:  # an unset optional section (controllability, value)
                     node[part] = {}
                 node = node[part]
                 if not isinstance(node, dict):
@@ -696,8 +740,17 @@ def build_model(spec: ExperimentSpec, env: gym.Env, *, seed: int | None = None) 
     cls = model_class(spec.model.name)
     if spec.model.observation == "pixels":
         return cls.for_env(env, **spec.model.kwargs)
-    kwargs = {**cls.task_defaults(TASKS.get(base_env_id(env))), **spec.model.kwargs}
-    return cls.for_spaces(_state_space(spec, env), env.action_space, **kwargs)
+    from ccmbrl.envs import get_state_sampler
+
+    base = base_env_id(env)
+    defaults = cls.task_defaults(TASKS.get(base))
+    space = _state_space(spec, env)
+    state_dim = np.shape(get_state_sampler(base)(np.random.default_rng(0), 1))[-1]
+    if spec.model.observation == "features" and space.shape[0] != state_dim:
+        # the task's known reward and termination read the state's own layout (the cart-pole's
+        # θ at index 2), not the features' (cos θ, sin θ there): learn them instead
+        defaults.pop("known_reward", None)
+    return cls.for_spaces(space, env.action_space, **{**defaults, **spec.model.kwargs})
 
 
 def _plugins(spec: ExperimentSpec) -> list[Any]:
@@ -742,6 +795,69 @@ def train(
     return train_model(model, dataset, plugins=_plugins(spec), epochs=m.epochs,
                        batch_size=m.batch_size, lr=m.lr, dynamics_epochs=m.dynamics_epochs,
                        seed=_at(spec, seed), **fit_kwargs)  # fmt: skip
+
+
+def trained_model(
+    spec: ExperimentSpec,
+    env: gym.Env,
+    *,
+    seed: int | None = None,
+    progress_bar: bool = False,
+) -> tuple[Any, Any, dict[str, float]]:
+    """Collect the spec's training data, build its model and train it (in eval mode after):
+    :func:`run`'s steps before scoring, for scripts that score it their own way.
+
+    :param spec: the spec of a learned model (not ``"oracle"`` or ``"random"``)
+    :param env: the env (:func:`make_env`)
+    :param seed: the run's seed (default: the spec's one seed)
+    :param progress_bar: show progress bars
+    :return: ``(model, dataset, {"collect_s", "train_s"})``, the dataset as the model observes
+        it (:func:`model_dataset`)
+    """
+    if not _trainable_name(spec.model.name):
+        raise ValueError(f"model {spec.model.name!r} is not learned: build it with build_model")
+    t = time.perf_counter()  # data first, then the seeded initialisation, as every entry point
+    ds = make_dataset(spec, env, seed=seed, progress_bar=progress_bar)
+    collect_s = time.perf_counter() - t
+    model = build_model(spec, env, seed=seed)
+    t = time.perf_counter()
+    data = model_dataset(spec, ds, env)
+    train(spec, model, data, seed=seed, progress_bar=progress_bar)
+    model.eval()
+    return model, data, {"collect_s": collect_s, "train_s": time.perf_counter() - t}
+
+
+def _trainable_name(name: str) -> bool:
+    return name not in (ORACLE, RANDOM)
+
+
+def fit_terminal_value(
+    spec: ExperimentSpec,
+    model: Any,
+    dataset: Any,
+    *,
+    seed: int | None = None,
+    progress_bar: bool = False,
+) -> tuple[Any, dict[str, float]]:
+    """Fit the spec's terminal value (``spec.value``) for a trained model on its dataset.
+
+    :param spec: the spec (``value`` must be set)
+    :param model: the trained model
+    :param dataset: its dataset (:func:`model_dataset`)
+    :param seed: the run's seed (default: the spec's one seed)
+    :param progress_bar: a bar over the fit's steps
+    :return: :func:`ccmbrl.planning.fit_value`'s ``(value, info)``
+    """
+    from ccmbrl.planning import fit_value
+
+    v = spec.value
+    if v is None:
+        raise ValueError("spec.value is None: set value={} (or value.discount=0.99) to fit one")
+    if not _trainable(model):
+        raise ValueError(f"model {spec.model.name!r} is not learned: only a learned model's "
+                         "latents get a terminal value")  # fmt: skip
+    return fit_value(model, dataset, discount=v.discount, steps=v.steps, seed=_at(spec, seed),
+                     progress_bar=progress_bar, **v.kwargs)  # fmt: skip
 
 
 def refit_dynamics(
@@ -860,6 +976,7 @@ def make_controller(
     env: gym.Env,
     *,
     seed: int | None = None,
+    terminal_value: Any = None,
 ) -> Any:
     """The closed-loop controller of a row: MPC with the spec's planner on its objective.
 
@@ -872,6 +989,8 @@ def make_controller(
     :param model: the trained model (``None`` for ``"random"``, or the oracle built afresh)
     :param env: the env
     :param seed: the run's seed (default: the spec's one seed)
+    :param terminal_value: a learned model's value of the latent after the horizon
+        (:func:`fit_terminal_value`), added to the ``"return"`` objective; ``None``: none
     :return: a controller (``reset(seed)``, ``act(obs, info)``)
     """
     from ccmbrl import evaluation as ev
@@ -889,7 +1008,12 @@ def make_controller(
         model = StateOracle(env=env)
     if model is None:
         raise ValueError(f"model {spec.model.name!r} needs a trained model: build_model + train")
-    cost = RewardObjective(model) if objective == "return" else None
+    if terminal_value is not None and (objective != "return" or oracle):
+        raise ValueError(
+            f"a terminal value needs a learned model on the 'return' objective, not model "
+            f"{spec.model.name!r} on {objective!r}: set protocol.objective=return, or drop it"
+        )
+    cost = RewardObjective(model, terminal_value=terminal_value) if objective == "return" else None
     if protocol is None:
         if cost is None:
             raise ValueError(
@@ -939,6 +1063,7 @@ def score(
     *,
     seed: int | None = None,
     progress_bar: bool = False,
+    terminal_value: Any = None,
 ) -> dict[str, Any]:
     """:func:`evaluate` of :func:`make_controller`, with ``ms_per_action`` and ``horizon``.
 
@@ -947,12 +1072,13 @@ def score(
     :param env: the env
     :param seed: the run's seed (default: the spec's one seed)
     :param progress_bar: a bar over start states
+    :param terminal_value: the model's terminal value (:func:`fit_terminal_value`), or ``None``
     :return: the scores (see :class:`ExperimentResult`)
     """
     from ccmbrl.planning import resolve_horizon
 
     t = time.perf_counter()
-    controller = make_controller(spec, model, env, seed=seed)
+    controller = make_controller(spec, model, env, seed=seed, terminal_value=terminal_value)
     res = evaluate(spec, controller, env, seed=seed, progress_bar=progress_bar)
     elapsed = time.perf_counter() - t
     protocol = resolve_protocol(spec, env)
@@ -996,19 +1122,21 @@ def run(spec: ExperimentSpec, *, progress_bar: bool = False) -> ExperimentResult
         env = make_env(spec)
         try:
             row: dict[str, Any] = {"seed": seed, "collect_s": 0.0, "train_s": 0.0}
-            learned = spec.model.name not in (ORACLE, RANDOM)
-            if learned:  # data first, then the seeded initialisation, as every entry point did
-                t = time.perf_counter()
-                ds = make_dataset(spec, env, seed=seed, progress_bar=progress_bar)
-                row["collect_s"] = time.perf_counter() - t
-            model = build_model(spec, env, seed=seed)
-            if learned:
-                t = time.perf_counter()
-                train(spec, model, model_dataset(spec, ds, env), seed=seed,
-                      progress_bar=progress_bar)  # fmt: skip
-                row["train_s"] = time.perf_counter() - t
-                model.eval()
-            row.update(score(spec, model, env, seed=seed, progress_bar=progress_bar))
+            learned = _trainable_name(spec.model.name)
+            value = None
+            if not learned:
+                model = build_model(spec, env, seed=seed)
+            else:
+                model, data, times = trained_model(spec, env, seed=seed, progress_bar=progress_bar)
+                row.update(times)
+                if spec.value is not None:
+                    t = time.perf_counter()
+                    value, info = fit_terminal_value(spec, model, data, seed=seed,
+                                                     progress_bar=progress_bar)  # fmt: skip
+                    row.update({f"value_{k}": x for k, x in info.items()},
+                               value_s=time.perf_counter() - t)  # fmt: skip
+            row.update(score(spec, model, env, seed=seed, progress_bar=progress_bar,
+                             terminal_value=value))  # fmt: skip
             if spec.probe and learned:
                 r2 = probe(model, make_dataset(spec, env, split="held_out", seed=seed))
                 row["probe_r2"], row["probe_r2_linear"] = r2["quadratic"], r2["linear"]

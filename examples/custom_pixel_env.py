@@ -3,12 +3,14 @@
 The state is a position and a velocity, not an angle, and ccmbrl ships no task for it: the agent
 builds its general default pixel model (a flat keypoint code) and plans on its predicted return.
 
-python examples/custom_pixel_env.py --timesteps 1500 --eval-episodes 10 [--frames 5]
+python examples/custom_pixel_env.py --timesteps 1500 --eval-episodes 10 [--frames 5] \
+    [--agent-kwargs '{"terminal_value": true, "horizon": 5}']
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 from typing import Any
 
 import gymnasium as gym
@@ -93,7 +95,15 @@ def main() -> None:
         default=2,
         help="frames per observation; the velocity is read from all",
     )
+    parser.add_argument(
+        "--agent-kwargs",
+        type=json.loads,
+        default={},
+        help="further MPCAgent arguments as JSON, e.g. '{\"terminal_value\": true}'",
+    )
     args = parser.parse_args()
+    if not isinstance(args.agent_kwargs, dict):
+        parser.error(f"--agent-kwargs {args.agent_kwargs!r} must be a JSON object")
     torch.set_num_threads(1)  # planning is many small ops: one thread is fastest
     register()
 
@@ -109,7 +119,9 @@ def main() -> None:
             total, done = total + float(r), terminated or truncated
         random_returns.append(total)
     # the default pixel model reads the velocity from every frame (a slope over more than two)
-    agent = MPCAgent(env=gym.make(PIXEL_ENV_ID, frames=args.frames), seed=args.seed)
+    agent = MPCAgent(
+        env=gym.make(PIXEL_ENV_ID, frames=args.frames), seed=args.seed, **args.agent_kwargs
+    )
     print(f"world model: {type(agent.world_model).__name__} {agent.world_model.config()}")
     agent.learn(total_timesteps=args.timesteps)
     eval_env.reset(seed=1_000)

@@ -219,3 +219,44 @@ def test_episodes_protocol_and_random_rows():
     with pytest.raises(ValueError, match="set protocol.objective to 'return'"):
         xp.make_controller(quadratic, mlp, env, seed=0)
     env.close()
+
+
+def test_runner_fits_and_plans_with_the_spec_value():
+    from ccmbrl import evaluation as ev
+    from ccmbrl.planning import RewardObjective, fit_value, make_planner
+
+    spec = tiny("MLP", model={"observation": "features"}, value={"steps": 30})
+    row = xp.run(spec).rows[0]
+    assert {"value_td_loss", "value_v_loss", "value_s"} <= set(row)
+    env = xp.make_env(spec)
+    ds = xp.make_dataset(spec, env)
+    mlp = xp.build_model(spec, env)
+    data = xp.model_dataset(spec, ds, env)
+    xp.train(spec, mlp, data)
+    mlp.eval()
+    value, info = fit_value(mlp, data, steps=30, seed=0)
+    assert info["td_loss"] == row["value_td_loss"]
+    planner = make_planner("icem", horizon=20, seed=0, **FAST_PLANNER)
+    direct = ev.evaluate_control(mlp, env, planner, "pendulum-swingup",
+                                 latent_fn=xp.latent_fn(spec, env),
+                                 cost=RewardObjective(mlp, terminal_value=value), n_starts=1,
+                                 steps=4)  # fmt: skip
+    assert row["return_per_start"] == direct["return_per_start"]
+    env.close()
+
+
+def test_feature_models_learn_what_the_task_knows_only_on_the_state_layout():
+    # CartPole-v1's known termination reads θ at index 2 of the state; its features hold cos θ
+    # there, so a features model must learn the reward and termination instead
+    for observation, known in (("state", "CartPole-v1"), ("features", None)):
+        spec = tiny("MLP", env={"id": "ccmbrl/PixelCartPole-v1", "kwargs": {}},
+                    model={"observation": observation}, protocol={"name": "cartpole"})  # fmt: skip
+        env = xp.make_env(spec)
+        assert xp.build_model(spec, env).known_reward == known
+        env.close()
+    # where the features are the state (MountainCarContinuous: no angle), the known reward stays
+    spec = tiny("MLP", env={"id": "ccmbrl/PixelMountainCarContinuous-v0", "kwargs": {}},
+                model={"observation": "features"}, protocol={"name": None})  # fmt: skip
+    env = xp.make_env(spec)
+    assert xp.build_model(spec, env).known_reward == "MountainCarContinuous-v0"
+    env.close()

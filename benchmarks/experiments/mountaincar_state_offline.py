@@ -7,8 +7,6 @@ The MLP observes the true state (x, v) of N uniform transitions (seed 0) with it
 one-step error is read on 2,000 held-out transitions (seed 1).
 """
 
-import time
-
 import numpy as np
 import torch
 
@@ -25,12 +23,8 @@ parser = xp.spec_parser(SPEC, __doc__)
 parser.add_argument("--steps", type=int, default=150, help="longest real trajectory (steps)")
 spec, args = xp.spec_from_argv(parser)
 env = xp.make_env(spec)
-sds = xp.model_dataset(spec, xp.make_dataset(spec, env), env)
-mlp = xp.build_model(spec, env)
-t = time.perf_counter()
-xp.train(spec, mlp, sds)
-mlp.eval()
-print(f"trained {time.perf_counter() - t:.0f} s")
+mlp, sds, times = xp.trained_model(spec, env)
+print(f"trained {times['train_s']:.0f} s")
 # one-step error on held-out uniform transitions
 ho = xp.model_dataset(spec, xp.make_dataset(spec, env, split="held_out"), env)
 with torch.no_grad():

@@ -10,8 +10,11 @@ the dynamics' prediction from the last belief (``K = 1``: the frames alone, the 
 ``update``); ``--start-mean`` gives an episode's first step the mean one-hot previous action
 instead of zeros. ``--goal-weight W`` plans on the learned return plus ``W`` times a latent goal
 cost on the frame part of the latent (``QuadraticCost`` around the goal image's code; the
-protocol's quadratic objective alone is ``protocol.objective=quadratic``). ``--trace N`` prints the first ``N`` steps of the first Gymnasium episode: the true
-state against a quadratic probe of the belief (fitted on 3,000 held-out transitions).
+protocol's quadratic objective alone is ``protocol.objective=quadratic``). ``--value`` plans on
+the learned return plus a terminal value (``ccmbrl.planning.fit_value``, ``value.*`` settings)
+fitted on a fresh set of the spec's training data (``data.*``). ``--trace N`` prints the first
+``N`` steps of the first Gymnasium episode: the true state against a quadratic probe of the
+belief (fitted on 3,000 held-out transitions).
 
 python benchmarks/experiments/score_saved.py --model m.pt planner.seed=1
 python benchmarks/experiments/score_saved.py --model m.pt protocol.name=episodes --trace 30
@@ -131,6 +134,8 @@ def main() -> None:
                         help="an episode's first previous action: the mean one-hot, not zeros")  # fmt: skip
     parser.add_argument("--goal-weight", type=float, default=0.0,
                         help="add this weight times a latent goal cost to the learned return")  # fmt: skip
+    parser.add_argument("--value", action="store_true",
+                        help="add a terminal value fitted on fresh training data to the return")  # fmt: skip
     parser.add_argument("--trace", type=int, default=0, help="trace this many steps (0: none)")
     torch.set_num_threads(1)
     spec, args = xp.spec_from_argv(parser)
@@ -141,12 +146,20 @@ def main() -> None:
             parser.error("--velocity-gain and --start-mean need a FrameAE(previous_action=True)")
         gain = 1.0 if args.velocity_gain is None else args.velocity_gain
         velocity_gain_filter(model, gain, args.start_mean)
+    if args.value and args.goal_weight:
+        parser.error("--value and --goal-weight are two objectives: pick one")
+    value = None
+    if args.value:
+        spec = spec if spec.value is not None else spec.replace(value=xp.ValueSpec())
+        data = xp.model_dataset(spec, xp.make_dataset(spec, env), env)
+        value, info = xp.fit_terminal_value(spec, model, data)
+        print("value fit", {k: round(v, 3) for k, v in info.items()}, flush=True)
     if args.goal_weight:
         planner = xp.build_planner(spec, env)
         objective = ReturnAndGoal(model, env, args.goal_weight)
         r = xp.evaluate(spec, ev.LatentMPC(model, planner, objective, env.action_space), env)
     else:
-        r = xp.score(spec, model, env)
+        r = xp.score(spec, model, env, terminal_value=value)
     key = "time_in_goal" if "time_in_goal" in r else "return"
     per = r.get("time_in_goal_per_start", r.get("return_per_start"))
     # the run's seed (seeds=[S]) seeds the starts and, unless planner.seed is set, the planner:
@@ -154,7 +167,7 @@ def main() -> None:
     starts = spec.seed if spec.protocol.seed is None else spec.protocol.seed
     planner_seed = spec.seed if spec.planner.seed is None else spec.planner.seed
     print(f"{args.model} {args.settings} gain {args.velocity_gain} goal weight "
-          f"{args.goal_weight} (starts seed {starts}, planner seed {planner_seed}): {key} "
+          f"{args.goal_weight} value {args.value} (starts seed {starts}, planner seed {planner_seed}): {key} "
           f"{r[key]:.3f} (per start {np.round(per, 2).tolist()}), "
           f"{r.get('ms_per_action', float('nan')):.1f} ms/action")  # fmt: skip
     if args.trace:

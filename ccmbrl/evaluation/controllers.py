@@ -12,6 +12,8 @@ Everything that is scored is one:
 - :class:`ZeroController` / :class:`RandomController` — the baselines;
 - :class:`StateNoiseController` — a state controller that sees the true state through noise:
   how precise must a learned code be for control to work?
+- :class:`ValueController` — a learned value's own greedy policy (no planning): how good is
+  the value a planner adds at the horizon?
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ __all__ = [
     "PolicyController",
     "RandomController",
     "StateNoiseController",
+    "ValueController",
     "ZeroController",
     "encoder_latent_fn",
     "goal_latent",
@@ -220,6 +223,52 @@ class LatentMPC:
         if self.filters:
             return self.controller.act(torch.as_tensor(obs).unsqueeze(0))[0]
         return self.controller.plan(self.latent_fn(obs, info))[0]
+
+
+class ValueController:
+    """The greedy policy of a learned value (:class:`~ccmbrl.planning.LatentValue`): at every
+    step the candidate action of the highest Q at the observation's latent, no model rollout.
+
+    :param model: the world model whose latents the value was fitted on (its encoder)
+    :param value: the fitted value
+    :param action_space: the env's action space
+    :param latent_fn: ``(obs, info) -> (1, n)`` latent; default ``model``'s encoder mean
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        value: Any,
+        action_space: gym.Space,
+        *,
+        latent_fn: LatentFn | None = None,
+    ) -> None:
+        if not callable(getattr(value, "best_action", None)):
+            raise TypeError(
+                f"value={value!r} has no best_action(z): pass a LatentValue "
+                "(ccmbrl.planning.fit_value)"
+            )
+        self.value, self.action_space = value, action_space
+        self.latent_fn = latent_fn or encoder_latent_fn(model)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Nothing to reset (the policy is a function of the latent).
+
+        :param seed: unused
+        """
+
+    def act(self, obs: np.ndarray, info: dict) -> Any:
+        """The value's best candidate action at the observation's latent.
+
+        :param obs: observation
+        :param info: info (a state model's latent reads ``info["state"]``)
+        :return: env action
+        """
+        from ccmbrl.models import from_model_action
+
+        with torch.no_grad():
+            a = self.value.best_action(self.latent_fn(obs, info).float())
+        return from_model_action(self.action_space, a)[0]
 
 
 class PolicyController:

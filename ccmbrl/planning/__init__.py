@@ -30,6 +30,7 @@ from ccmbrl.planning.model_env import (
 from ccmbrl.planning.mpc import OBJECTIVES, MPCController, resolve_objective
 from ccmbrl.planning.objectives import Objective, QuadraticCost, RewardObjective
 from ccmbrl.planning.sampling import CEM, ICEM, MPPI, RandomShooting
+from ccmbrl.planning.value import LatentValue, fit_value, latent_transitions
 
 __all__ = [
     "CEM",
@@ -40,6 +41,7 @@ __all__ = [
     "OBJECTIVES",
     "PLANNERS",
     "LatentDynamics",
+    "LatentValue",
     "LatentModelEnv",
     "LocalDynamics",
     "MPCController",
@@ -52,7 +54,9 @@ __all__ = [
     "StateOracle",
     "colored_noise",
     "default_horizon",
+    "fit_value",
     "goal_state_for",
+    "latent_transitions",
     "make_planner",
     "register_planner",
     "resolve_horizon",

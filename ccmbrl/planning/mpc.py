@@ -120,6 +120,8 @@ class MPCController:
     :param cost_R: model-action weight of the quadratic cost
     :param encoder: ``encoder(obs_batch) -> (B, n)`` latents for :meth:`act`; default the
         model's encoder mean (not for a recurrent model, which filters its own belief)
+    :param terminal_value: ``V(z)`` added at the end of every plan of the ``"return"``
+        objective (a :class:`~ccmbrl.planning.LatentValue`), or ``None``
 
     A recurrent model (``model.is_recurrent``) is filtered, one belief per row: each
     :meth:`act` sets ``belief = model.update(belief, obs, previous_action)`` (the previous
@@ -140,6 +142,7 @@ class MPCController:
         cost_Q: Any = 1.0,
         cost_R: Any = 0.01,
         encoder: Callable[[Any], torch.Tensor] | None = None,
+        terminal_value: Any = None,
     ) -> None:
         if not callable(getattr(optimizer, "optimize", None)):
             raise TypeError(
@@ -163,7 +166,14 @@ class MPCController:
         resolved = resolve_objective(model, objective)
         #: ``"return"``, ``"quadratic"`` or ``"custom"`` (an objective was passed)
         self.objective_name = resolved if isinstance(resolved, str) else "custom"
-        self._objective = RewardObjective(model) if resolved == "return" else None
+        if terminal_value is not None and resolved != "return":
+            raise ValueError(
+                f"terminal_value is added to the 'return' objective, not to {objective!r}: "
+                "use objective='return' (a model with a reward head), or drop terminal_value"
+            )
+        self._objective = (
+            RewardObjective(model, terminal_value=terminal_value) if resolved == "return" else None
+        )
         if self.objective_name == "custom":
             self._objective = resolved
         self._goal: GoalLatent = goal_latent

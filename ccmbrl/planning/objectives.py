@@ -169,20 +169,25 @@ class QuadraticCost(nn.Module):
 
 
 class RewardObjective:
-    """Minus the predicted (discounted) return: ``−Σ_k γ^k c_{<k} r̂(z_k, a_k, z_{k+1})``.
+    """Minus the predicted (discounted) return: ``−Σ_k γ^k c_{<k} r̂(z_k, a_k, z_{k+1})``, and
+    with a ``terminal_value`` also ``− γ^H c_{<H} V(z_H)``.
 
     ``r̂`` is the model's reward head (:meth:`ccmbrl.models.WorldModel.reward`) and ``c_{<k}`` the
     product of its predicted continuation probabilities before step ``k``
     (:meth:`ccmbrl.models.WorldModel.continuation`, 1 for models without termination). This is
-    the env's own objective, so no goal latent and no latent weighting is needed.
+    the env's own objective, so no goal latent and no latent weighting is needed. ``V`` is what
+    the return after the horizon is worth (:func:`ccmbrl.planning.fit_value`), for tasks whose
+    reward lies further away than a plan looks.
 
     :param model: a world model with a reward head (``model.has_reward``)
     :param discount: per-step discount γ in (0, 1]
+    :param terminal_value: ``V(z) -> (...)`` of latents ``(..., n)`` (a
+        :class:`~ccmbrl.planning.LatentValue`), or ``None``
     """
 
     needs_start = True
 
-    def __init__(self, model: Any, discount: float = 1.0) -> None:
+    def __init__(self, model: Any, discount: float = 1.0, terminal_value: Any = None) -> None:
         if not getattr(model, "has_reward", False):
             raise TypeError(
                 f"{type(model).__name__} has no reward head: plan with "
@@ -190,11 +195,18 @@ class RewardObjective:
             )
         if not (isinstance(discount, (int, float)) and 0.0 < float(discount) <= 1.0):
             raise ValueError(f"discount={discount!r} must be a number in (0, 1]")
+        if terminal_value is not None and not callable(terminal_value):
+            raise TypeError(
+                f"terminal_value={terminal_value!r} is not callable: pass a LatentValue "
+                "(ccmbrl.planning.fit_value) or None"
+            )
         self.model = model
         self.discount = float(discount)
+        self.terminal_value = terminal_value
 
     def __repr__(self) -> str:
-        return f"RewardObjective({type(self.model).__name__}, discount={self.discount})"
+        value = "" if self.terminal_value is None else ", terminal_value"
+        return f"RewardObjective({type(self.model).__name__}, discount={self.discount}{value})"
 
     def __call__(
         self, z_seq: torch.Tensor, a_seq: torch.Tensor, start: torch.Tensor | None = None
@@ -213,12 +225,17 @@ class RewardObjective:
         z_prev = torch.cat([z0, z_seq[:, :, :-1]], 2)
         r = self.model.reward(z_prev, a_seq, z_seq)
         cont = self.model.continuation(z_prev, a_seq, z_seq)
+        alive = None
         if cont is not None:  # reward of step k counts only if no earlier step terminated
             alive = torch.cumprod(cont, -1)
             r = r * torch.cat([torch.ones_like(alive[..., :1]), alive[..., :-1]], -1)
         if self.discount < 1.0:
             r = r * self.discount ** torch.arange(H, device=r.device, dtype=r.dtype)
-        return -r.sum(-1)
+        ret = r.sum(-1)
+        if self.terminal_value is not None:  # the return after the horizon, if still running
+            v = self.terminal_value(z_seq[:, :, -1]).to(ret.dtype) * self.discount**H
+            ret = ret + (v if alive is None else v * alive[..., -1])
+        return -ret
 
 
 def quadratize(
