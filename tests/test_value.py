@@ -92,6 +92,12 @@ def test_latent_transitions_of_a_state_model(fitted):
     assert torch.allclose(lt["obs"], torch.as_tensor(ds.obs))
     assert lt["action"].shape == (len(ds), 1) and lt["terminated"].dtype == torch.bool
 
+    class Recurrent(MLP):  # plans from a belief it does not expose per transition
+        is_recurrent = True
+
+    with pytest.raises(TypeError, match="is recurrent"):
+        latent_transitions(Recurrent.for_spaces(ds.observation_space, ds.action_space), ds)
+
 
 def test_objective_adds_the_discounted_value_of_the_last_latent():
     class Flat:  # a reward head of zeros, no termination

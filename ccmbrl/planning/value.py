@@ -184,6 +184,13 @@ def latent_transitions(model: Any, dataset: Any, chunk: int = 1024) -> dict[str,
     """
     from ccmbrl._training_inputs import dataset_tensors
 
+    decoupled = callable(getattr(model, "latent_transitions", None))
+    if getattr(model, "is_recurrent", False) and not decoupled:
+        raise TypeError(
+            f"{type(model).__name__} is recurrent: it plans from a filtered belief, not from the "
+            "encoder's latent of one observation, so a value of encoder latents would not fit "
+            "its plans; give it latent_transitions(data) -> the latents it plans in"
+        )
     data = dataset_tensors(model, dataset)
     if data.get("reward") is None:
         raise ValueError(
@@ -195,7 +202,7 @@ def latent_transitions(model: Any, dataset: Any, chunk: int = 1024) -> dict[str,
     was_training = model.training
     model.eval()
     try:
-        if callable(getattr(model, "latent_transitions", None)):
+        if decoupled:
             out = model.latent_transitions(data, chunk=chunk)
         else:
             with torch.no_grad():
