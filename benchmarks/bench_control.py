@@ -95,10 +95,10 @@ def base_spec(env_id, protocol, n_data, steps, n_starts, args, *, dt=None, horiz
     )
 
 
-def learned_row(spec, env, ds, *, value=False, **model):
+def learned_row(spec, env, ds, **model):
     """Build, train and score one model of the table on its dataset; returns its score row
-    and the model. With ``value``, the row is scored a second time with a terminal value fitted
-    on the same data (``spec.value``, default ``ValueSpec()``), under ``row["with_value"]``."""
+    and the model. Where the spec has a ``value`` (``--value``), a learned row is scored a
+    second time with a terminal value fitted on the same data, under ``row["with_value"]``."""
     spec = spec.replace(model=model)
     m = xp.build_model(spec, env)
     train_s = 0.0
@@ -111,15 +111,14 @@ def learned_row(spec, env, ds, *, value=False, **model):
         m.eval()
     row = xp.score(spec, m, env)
     row.update(train_s=train_s, ms_per_step=row["ms_per_action"])
-    if value and spec.model.name not in (xp.ORACLE, xp.RANDOM):
-        vspec = spec if spec.value is not None else spec.replace(value=xp.ValueSpec())
+    if spec.value is not None and spec.model.name not in (xp.ORACLE, xp.RANDOM):
         t = time.perf_counter()
-        v, info = xp.fit_terminal_value(vspec, m, data)
+        v, info = xp.fit_terminal_value(spec, m, data)
         value_s = time.perf_counter() - t
-        vrow = xp.score(vspec, m, env, terminal_value=v)
+        vrow = xp.score(spec, m, env, terminal_value=v)
         vrow.update(train_s=train_s + value_s, value_s=value_s, value_fit=info,
                     ms_per_step=vrow["ms_per_action"],
-                    value_spec=vspec.value.to_dict())  # fmt: skip
+                    value_spec=spec.value.to_dict())  # fmt: skip
         row["with_value"] = vrow
     return row, m
 
@@ -142,7 +141,7 @@ def run_task(env_id, dt, n_data, steps, n_starts, args):
                "FrameAE (pixels)": dict(name="FrameAE", epochs=1 if quick else None,
                                         dynamics_epochs=2 if quick else None)}  # fmt: skip
     for label, model in learned.items():
-        rows[label], _ = learned_row(spec, env, ds, value=args.value, **model)
+        rows[label], _ = learned_row(spec, env, ds, **model)
         if "with_value" in rows[label]:
             rows[label + " + value"] = rows[label].pop("with_value")
     if not args.no_e2c:  # the paper's model on the paper's latent quadratic cost
@@ -228,11 +227,11 @@ def cartpole_table(args, n_data, steps, n_starts, out):
 # ---------------------------------------------------------------------------------------------
 # Episode-return tables (issue 17): envs without a protocol, from Gymnasium's own starts
 # ---------------------------------------------------------------------------------------------
-def episode_row(label, spec, env, ds, rows, *, value=False, **model):
-    """One row of an episode-return table (and with ``value`` its terminal-value twin, labelled
+def episode_row(label, spec, env, ds, rows, **model):
+    """One row of an episode-return table (and, where the spec has a value, its twin, labelled
     ``label + " + value"``) into ``rows``, with the per-episode returns printed; returns the
     model."""
-    row, m = learned_row(spec, env, ds, value=value, **model)
+    row, m = learned_row(spec, env, ds, **model)
     twin = row.pop("with_value", None)
     for name, r in ((label, row), (label + " + value", twin)):
         if r is None:
@@ -284,13 +283,13 @@ def run_episode_task(key, args):
     probe, probe_lin = {}, {}
     quick = dict(epochs=1, dynamics_epochs=2) if args.quick else {}
     if "state" in args.rows:  # on Gymnasium's state observation; the task's known reward if any
-        episode_row("MLP (state)", spec, env, ds, rows, value=args.value, name="MLP",
+        episode_row("MLP (state)", spec, env, ds, rows, name="MLP",
                     observation="features", epochs=5 if args.quick else None)  # fmt: skip
         for name in ("MLP (state)", "MLP (state) + value"):
             if name in rows:
                 rows[name]["model_kwargs"] = MLP.task_defaults(task)
     if "pixel" in args.rows:  # the task's defaults, --frame-ae-kwargs over them
-        fae = episode_row("FrameAE (pixels)", spec, env, ds, rows, value=args.value,
+        fae = episode_row("FrameAE (pixels)", spec, env, ds, rows,
                           name="FrameAE", kwargs=args.frame_ae_kwargs, **quick)  # fmt: skip
         for name in ("FrameAE (pixels)", "FrameAE (pixels) + value"):
             if name in rows:
