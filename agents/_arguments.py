@@ -18,6 +18,7 @@ from ccmbrl.models import MODELS
 from ccmbrl.models.base import WorldModel
 from ccmbrl.planning.horizon import check_horizon
 from ccmbrl.planning.objectives import check_cost_weight
+from ccmbrl.planning.value import split_value_kwargs
 
 
 def resolve_policy(policy: Any) -> tuple[type[BasePolicy], type[WorldModel] | None, Any]:
@@ -66,6 +67,7 @@ def check_arguments(
     refit_growth: Any = 1.0,
     terminal_value: Any = False,
     value_steps: Any = 2_000,
+    value_kwargs: Any = None,
 ) -> None:
     """Refuse ``MPCAgent`` arguments out of range, with the fix in the message.
 
@@ -89,9 +91,17 @@ def check_arguments(
         (a finite number >= 1.0)
     :param terminal_value: whether to learn and plan with a terminal value (a bool)
     :param value_steps: the value's gradient steps per refit (an integer >= 1)
+    :param value_kwargs: the value's options (a dict of the names
+        :func:`ccmbrl.planning.value.split_value_kwargs` knows, or ``None``)
     """
     if not isinstance(terminal_value, (bool, np.bool_)):
         raise ValueError(f"terminal_value={terminal_value!r} must be True or False")
+    split_value_kwargs(value_kwargs)
+    if value_kwargs and not terminal_value:
+        raise ValueError(
+            f"value_kwargs={value_kwargs!r} configures a terminal value, but terminal_value=False: "
+            "pass terminal_value=True as well, or drop value_kwargs"
+        )
     check_beta(beta)
     check_cost_weight(cost_Q, "cost_Q")
     check_cost_weight(cost_R, "cost_R")

@@ -50,6 +50,7 @@ from ccmbrl.data import TransitionDataset
 from ccmbrl.models import MODELS, default_model_name, space_action_dim, to_model_action
 from ccmbrl.models.base import WorldModel
 from ccmbrl.planning import DEFAULT_HORIZON, fit_value
+from ccmbrl.planning.value import split_value_kwargs
 from ccmbrl.recipes import train_model
 from ccmbrl.tasks import TASKS
 from ccmbrl.training import check_dataset_env
@@ -76,6 +77,7 @@ CONSTRUCTOR_ATTRIBUTES = {
     "refit_growth": "refit_growth",
     "terminal_value": "terminal_value",
     "value_steps": "value_steps",
+    "value_kwargs": "value_kwargs",
     "n_epochs": "n_epochs",
     "batch_size": "batch_size",
     "buffer_size": "buffer_size",
@@ -196,6 +198,10 @@ class MPCAgent(BaseAlgorithm):
         of each plan's last latent, so that a reward further away than the horizon counts
         (Acrobot, the mountain cars; docs/why-control.md §7); needs the ``"return"`` objective
     :param value_steps: gradient steps of the value per refit (it continues its weights)
+    :param value_kwargs: the value's options: its network's (``hidden``, ``layers``,
+        ``candidates``, ``head``, ``discount``) and its fit's (``batch_size``, ``lr``, ``tau``,
+        ``bound_targets``), as :func:`ccmbrl.planning.fit_value` names them; ``None``: its
+        defaults
     :param n_epochs: epochs over the replay buffer per refit; ``None``: the model's recipe
     :param batch_size: minibatch size of ``fit``; ``None``: the model's recipe
     :param buffer_size: replay buffer capacity in transitions (memory-mapped on disk)
@@ -233,6 +239,7 @@ class MPCAgent(BaseAlgorithm):
         refit_growth: float = 1.0,
         terminal_value: bool = False,
         value_steps: int = 2_000,
+        value_kwargs: dict[str, Any] | None = None,
         n_epochs: int | None = None,
         batch_size: int | None = None,
         buffer_size: int = 100_000,
@@ -274,6 +281,7 @@ class MPCAgent(BaseAlgorithm):
             refit_growth=refit_growth,
             terminal_value=terminal_value,
             value_steps=value_steps,
+            value_kwargs=value_kwargs,
         )
         if tensorboard_log is not None:
             self.tensorboard_log = os.fspath(tensorboard_log)  # a str: the zip stores it as JSON
@@ -298,6 +306,7 @@ class MPCAgent(BaseAlgorithm):
         self.refit_growth = float(refit_growth)
         self.terminal_value = bool(terminal_value)
         self.value_steps = int(value_steps)
+        self.value_kwargs = dict(value_kwargs or {})
         self.n_epochs = None if n_epochs is None else int(n_epochs)
         self.batch_size = None if batch_size is None else int(batch_size)
         self.buffer_size = int(buffer_size)
@@ -366,6 +375,7 @@ class MPCAgent(BaseAlgorithm):
             seed=self.seed,
             objective=self.objective,
             terminal_value=self.terminal_value,
+            value_kwargs=split_value_kwargs(self.value_kwargs)[0],
         )
         self.policy = self.policy.to(self.device)
         self.policy.check_can_plan()
@@ -524,6 +534,7 @@ class MPCAgent(BaseAlgorithm):
                 steps=self.value_steps,
                 seed=None if self.seed is None else self.seed + self._n_updates,
                 value=self.policy.value,
+                **split_value_kwargs(self.value_kwargs)[1],
             )
             for key, x in info.items():  # train/value_td_loss, train/value_mean, …
                 self.logger.record(

@@ -27,6 +27,7 @@ from ccmbrl.planning import (
     make_planner,
     resolve_objective,
 )
+from ccmbrl.planning.value import split_value_kwargs
 
 __all__ = ["OBJECTIVES", "MPCPolicy"]
 
@@ -80,6 +81,8 @@ class MPCPolicy(BasePolicy):
     :param terminal_value: plan on the return plus a learned value of the last latent
         (:attr:`value`, a :class:`~ccmbrl.planning.LatentValue`, saved in ``policy.pth``; worth
         0 until ``MPCAgent.train`` fits it); needs the ``"return"`` objective
+    :param value_kwargs: the value network's options (:data:`ccmbrl.planning.value.VALUE_NET_KEYS`:
+        ``hidden``, ``layers``, ``candidates``, ``head``, ``discount``); ``None``: its defaults
     """
 
     def __init__(
@@ -98,6 +101,7 @@ class MPCPolicy(BasePolicy):
         seed: int | None = None,
         objective: str = "auto",
         terminal_value: bool = False,
+        value_kwargs: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(observation_space, action_space, normalize_images=False)
         if not isinstance(world_model, WorldModel):
@@ -138,10 +142,17 @@ class MPCPolicy(BasePolicy):
                 f"objective is {resolved!r}: use objective='return' with a reward-head model "
                 "(e.g. FrameAE or MLP), or terminal_value=False"
             )
+        net_kwargs, fit_kwargs = split_value_kwargs(value_kwargs)
+        if fit_kwargs:
+            raise ValueError(
+                f"value_kwargs has {sorted(fit_kwargs)[0]!r}, an option of the value's fit, not "
+                "of its network: give it to MPCAgent(value_kwargs=...), which fits the value"
+            )
         self.terminal_value = terminal_value
+        self.value_kwargs = net_kwargs
         #: the learned value of a plan's last latent (``terminal_value=True``), else ``None``
         self.value = (
-            LatentValue(world_model.latent_dim, ModelActionSpace.of(action_space))
+            LatentValue(world_model.latent_dim, ModelActionSpace.of(action_space), **net_kwargs)
             if terminal_value
             else None
         )
@@ -381,6 +392,7 @@ class MPCPolicy(BasePolicy):
             seed=self.seed,
             objective=self.objective,
             terminal_value=self.terminal_value,
+            value_kwargs=self.value_kwargs,
             world_model=self.world_model,
         )
         return data

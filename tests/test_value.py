@@ -166,6 +166,28 @@ def test_errors_name_the_value_and_the_fix():
         value(torch.zeros(4, 3))
 
 
+def test_bound_targets_clip_the_bootstrap_to_the_rewards_returns():
+    """A value that starts at +1000 everywhere, where every reward is −1: bounded, the target
+    bootstraps from the largest return −1 can add up to (−1, one step), not from +1000."""
+    ds = chain(200)
+    model = MLP.for_spaces(ds.observation_space, ds.action_space)
+
+    def td_loss(bound: bool) -> float:
+        value = LatentValue(1, ModelActionSpace(1), discount=GAMMA, hidden=8)
+        for net in (value.q1, value.q2):
+            torch.nn.init.zeros_(net[-1].weight)
+            torch.nn.init.constant_(net[-1].bias, 1000.0)
+        _, info = fit_value(model, ds, steps=1, lr=1e-12, value=value, bound_targets=bound)
+        return info["td_loss"]
+
+    # bounded: every target is −1 or −1 + γ·(−1), so each error is at least 1000 + 1
+    assert td_loss(True) >= 2 * 1001.0**2
+    # free: a living transition's target is −1 + γ·1000, an error of about 101
+    assert td_loss(True) > 10 * td_loss(False)
+    with pytest.raises(ValueError, match="bound_targets=1"):
+        fit_value(model, ds, steps=1, bound_targets=1)
+
+
 def test_value_spec_round_trip_and_errors():
     spec = xp.ExperimentSpec().override("value.steps=10")
     assert spec.value == xp.ValueSpec(steps=10)
@@ -225,6 +247,7 @@ def test_agent_learns_saves_and_loads_its_value(tmp_path):
     loaded = MPCAgent.load(tmp_path / "a.zip")
     assert loaded.terminal_value and loaded.value_steps == 20
     assert torch.equal(loaded.policy.value(z), value(z))
+    assert loaded.value_kwargs == agent.value_kwargs
     env = gym.make("MountainCar-v0")
     obs, _ = env.reset(seed=1)
     assert agent.predict(obs, deterministic=True)[0] == loaded.predict(obs, deterministic=True)[0]
@@ -238,6 +261,39 @@ def test_agent_value_argument_errors():
     with pytest.raises(ValueError, match="objective='return'"):
         _agent(terminal_value=True, objective="quadratic")
     assert _agent().policy.value is None  # off by default: nothing to fit or save
+    with pytest.raises(ValueError, match="'width', which is not a value option"):
+        _agent(terminal_value=True, value_kwargs={"width": 8})
+    with pytest.raises(ValueError, match="pass terminal_value=True as well"):
+        _agent(value_kwargs={"hidden": 8})
+    with pytest.raises(ValueError, match="value_kwargs=3 must be a dict"):
+        _agent(terminal_value=True, value_kwargs=3)
+
+
+def test_agent_value_kwargs_build_and_fit_the_value(tmp_path, monkeypatch):
+    from ccmbrl.agents import MPCAgent
+    from ccmbrl.agents import mpc as mpc_module
+
+    kw = {"hidden": 16, "candidates": 4, "head": "max_q", "bound_targets": True, "tau": 0.5}
+    agent = _agent(terminal_value=True, value_steps=5, value_kwargs=kw)
+    value = agent.policy.value
+    assert value.q1[0].out_features == 16 and value.head == "max_q"
+    assert len(value.candidates) == 3  # MountainCar-v0 is Discrete(3): its one-hots
+    calls = []
+
+    def recorded(*args, **kwargs):
+        calls.append(kwargs)
+        return fit_value(*args, **kwargs)
+
+    monkeypatch.setattr(mpc_module, "fit_value", recorded)
+    agent.learn(130)
+    # the fit's options reach every fit; the network's went into the value once, at its build
+    assert calls and all(c["bound_targets"] is True and c["tau"] == 0.5 for c in calls)
+    assert all("hidden" not in c and c["value"] is value for c in calls)
+    z = torch.randn(8, value.latent_dim)
+    agent.save(tmp_path / "a.zip")
+    loaded = MPCAgent.load(tmp_path / "a.zip")
+    assert loaded.value_kwargs == kw and loaded.policy.value.q1[0].out_features == 16
+    assert torch.equal(loaded.policy.value(z), value(z))
 
 
 def test_greedy_controller_moves_towards_the_end(fitted):

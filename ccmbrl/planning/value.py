@@ -26,7 +26,15 @@ from torch import nn
 
 from ccmbrl.planning.model_env import ModelActionSpace
 
-__all__ = ["VALUE_HEADS", "LatentValue", "fit_value", "latent_transitions"]
+__all__ = [
+    "VALUE_FIT_KEYS",
+    "VALUE_HEADS",
+    "VALUE_NET_KEYS",
+    "LatentValue",
+    "fit_value",
+    "latent_transitions",
+    "split_value_kwargs",
+]
 
 
 def _mlp(sizes: list[int]) -> nn.Sequential:
@@ -62,6 +70,37 @@ def candidate_actions(actions: ModelActionSpace, n: int = 16, seed: int = 0) -> 
 #: the max over the candidate actions of the twin Q-networks itself (``"max_q"``, exact, about
 #: ``2 × candidates`` times the cost).
 VALUE_HEADS = ("v", "max_q")
+
+
+#: The :class:`LatentValue` constructor's options, and :func:`fit_value`'s options of one fit:
+#: the two halves of an agent's ``value_kwargs`` (:func:`split_value_kwargs`).
+VALUE_NET_KEYS = ("discount", "hidden", "layers", "candidates", "head")
+VALUE_FIT_KEYS = ("batch_size", "lr", "tau", "bound_targets")
+
+
+def split_value_kwargs(kwargs: dict[str, Any] | None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Split a value's options into the network's (:data:`VALUE_NET_KEYS`, what
+    :class:`LatentValue` is built with) and the fit's (:data:`VALUE_FIT_KEYS`, what every
+    :func:`fit_value` call of it takes).
+
+    :param kwargs: the options (``None``: none)
+    :return: ``(network options, fit options)``
+    """
+    kwargs = {} if kwargs is None else kwargs
+    if not isinstance(kwargs, dict):
+        raise ValueError(
+            f"value_kwargs={kwargs!r} must be a dict of value options, e.g. "
+            '{"hidden": 128, "candidates": 8}'
+        )
+    unknown = sorted(set(kwargs) - set(VALUE_NET_KEYS) - set(VALUE_FIT_KEYS))
+    if unknown:
+        raise ValueError(
+            f"value_kwargs has {unknown[0]!r}, which is not a value option: use any of "
+            f"{VALUE_NET_KEYS + VALUE_FIT_KEYS}"
+        )
+    net = {k: v for k, v in kwargs.items() if k in VALUE_NET_KEYS}
+    fit = {k: v for k, v in kwargs.items() if k in VALUE_FIT_KEYS}
+    return net, fit
 
 
 class LatentValue(nn.Module):
@@ -235,6 +274,7 @@ def fit_value(
     layers: int = 2,
     candidates: int = 16,
     head: str = "v",
+    bound_targets: bool = False,
     seed: int | None = 0,
     progress_bar: bool = False,
     value: LatentValue | None = None,
@@ -260,6 +300,10 @@ def fit_value(
     :param layers: hidden layers per Q-network
     :param candidates: candidate actions of a Box's max
     :param head: what the value answers, one of :data:`VALUE_HEADS`
+    :param bound_targets: clip the bootstrapped ``max Q̄(z')`` of every target to the returns
+        the data's rewards allow, ``[min(r_min, r_min / (1 − γ)), max(r_max, r_max / (1 − γ))]``
+        (an episode of one step or one that never ends): the max over candidate actions,
+        bootstrapped, otherwise inflates the value past any return the rewards can add up to
     :param seed: seed of the weights and the batches (``None``: torch's global generator)
     :param progress_bar: a tqdm bar over the steps
     :param value: a value to continue (``None``: a new one, built from the arguments above)
@@ -275,6 +319,8 @@ def fit_value(
         raise ValueError(f"tau={tau!r} must be in (0, 1], e.g. 0.005")
     if not (isinstance(lr, (int, float)) and float(lr) > 0.0):
         raise ValueError(f"lr={lr!r} must be > 0, e.g. 3e-4")
+    if not isinstance(bound_targets, (bool, np.bool_)):
+        raise ValueError(f"bound_targets={bound_targets!r} must be True or False")
     data = latent_transitions(model, dataset)
     z, a, z2 = data["obs"].float(), data["action"].float(), data["next_obs"].float()
     r = data["reward"].float().reshape(len(z))
@@ -299,6 +345,11 @@ def fit_value(
         )
     device = value.z_mean.device
     z, a, z2, r, alive = (x.to(device) for x in (z, a, z2, r, alive))
+    lo, hi = -float("inf"), float("inf")
+    if bound_targets:
+        horizon = 1.0 / (1.0 - value.discount)
+        r_min, r_max = float(r.min()), float(r.max())
+        lo, hi = min(r_min, r_min * horizon), max(r_max, r_max * horizon)
     value.z_mean.copy_(z.mean(0))
     value.z_std.copy_(z.std(0).clamp_min(1e-6))
     value.fitted.fill_(True)  # the targets below bootstrap from its own (target) values
@@ -316,7 +367,8 @@ def fit_value(
         idx = torch.randint(len(z), (int(batch_size),), generator=gen).to(device)
         zb = z[idx]
         with torch.no_grad():
-            y = r[idx] + value.discount * alive[idx] * target.max_q(z2[idx])
+            bootstrap = target.max_q(z2[idx]).clamp(lo, hi)
+            y = r[idx] + value.discount * alive[idx] * bootstrap
             v_target = value.max_q(zb)
         q1, q2 = value.q(zb, a[idx])
         td = nn.functional.mse_loss(q1, y) + nn.functional.mse_loss(q2, y)
