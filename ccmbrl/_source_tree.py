@@ -8,8 +8,12 @@ package found is the checkout's ``ccmbrl/``, which has no ``envs`` inside, and `
 failed with "cannot import name 'envs' from partially initialized module 'ccmbrl'".
 
 :func:`install` adds a finder that maps exactly those two subpackages to the checkout's folders,
-the way setuptools' editable finder does; it is consulted last, so an installed layout (an
-editable install, or a wheel whose ``ccmbrl/envs`` is inside the package) keeps precedence.
+the way setuptools' editable finder does. It is consulted first: the ``ccmbrl/`` being imported
+is this checkout's, so its ``envs/`` and ``agents/`` are the ones that belong to it. Consulted
+last, an editable install of *another* checkout (a copy of the tree on ``PYTHONPATH``, a second
+clone) mapped them to that one's folders, and the copy ran its own ``ccmbrl/`` with the other
+checkout's env records and agent, silently. A wheel's ``ccmbrl/`` has ``envs/`` inside and gets
+no finder.
 """
 
 from __future__ import annotations
@@ -57,5 +61,5 @@ def install(package_dir: str | Path) -> bool:
         return False
     if any(isinstance(f, _CheckoutFinder) and f.root == root for f in sys.meta_path):
         return False
-    sys.meta_path.append(_CheckoutFinder(root))
+    sys.meta_path.insert(0, _CheckoutFinder(root))
     return True
