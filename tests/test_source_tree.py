@@ -15,7 +15,10 @@ def test_a_copied_checkout_maps_its_own_envs_and_agents(tmp_path):
             ROOT / folder, tmp_path / folder, ignore=shutil.ignore_patterns("__pycache__")
         )
     shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
-    code = "import ccmbrl, ccmbrl.envs, ccmbrl.agents; print(ccmbrl.envs.__file__); print(ccmbrl.agents.__file__)"
+    code = (
+        "import ccmbrl, ccmbrl.envs, ccmbrl.agents; "
+        "print(ccmbrl.envs.__file__); print(ccmbrl.agents.__file__)"
+    )
     env = {**os.environ, "PYTHONPATH": str(tmp_path)}
     out = subprocess.run(
         [sys.executable, "-c", code],
