@@ -164,8 +164,10 @@ ACROBOT = EnvRecord(
     pixel_id="ccmbrl/PixelAcrobot-v1",
     image_size=(64, 64),
     renderer=AcrobotRenderer(),
-    # its full observation box
-    state_sampler=box_sampler([-PI, -PI, -4 * PI, -9 * PI], [PI, PI, 4 * PI, 9 * PI]),
+    # half its observation box's speeds (|θ̇1| ≤ 4π, |θ̇2| ≤ 9π there): at dt 0.2 s a link at
+    # 9π rad/s turns 5.7 rad between two frames, past the π a frame pair can resolve, and the
+    # full box spends most of the data on speeds the swing-up never reaches (why-control §7)
+    state_sampler=box_sampler([-PI, -PI, -2 * PI, -4 * PI], [PI, PI, 2 * PI, 4 * PI]),
 )
 
 #: The built-in records, in the order their pixel ids are registered.
