@@ -70,9 +70,10 @@ def main() -> None:
     base = statistics.median(samples[next(iter(VARIANTS))])
     rows = []
     for name, s in samples.items():
+        ratio = statistics.median(s) / base
         ms = 1000 * statistics.median(s)
-        rows.append({"variant": name, "ms_per_step": ms, "ratio_to_default": ms / (1000 * base)})
-        print(f"  {name:36s} {ms:7.2f} ms/step  ×{ms / (1000 * base):.2f} of the default")
+        rows.append({"variant": name, "ms_per_step": ms, "ratio_to_default": ratio})
+        print(f"  {name:36s} {ms:7.2f} ms/step  ×{ratio:.2f} of the default")
     result = {
         "steps": steps,
         "repeats": repeats,
@@ -84,7 +85,7 @@ def main() -> None:
                 "unit": "ms",
             }
             for r in rows
-        ],  # fmt: skip
+        ],
     }
     print(json.dumps(result["rows"], indent=1))
     write_result("value", result)
