@@ -34,7 +34,7 @@ args = parser.parse_args()
 env_id, steps, kw, seed = args.env_id, args.steps, args.kwargs, args.seed
 torch.set_num_threads(1)
 t = time.perf_counter()
-agent = MPCAgent("auto", env_id, seed=seed, verbose=0, **kw)
+agent = MPCAgent("auto", env_id, seed=seed, **{"verbose": 0, **kw})  # kw may set verbose
 print("horizon", agent.horizon, "planner", agent.planner, agent.policy.planner)
 agent.learn(steps)
 tl = time.perf_counter() - t
