@@ -8,12 +8,15 @@ Every agent trains for the same number of env steps into one ``tensorboard_log``
 ``MPC_<N>``, ``PPO_<N>``, ``SAC_<N>`` / ``DQN_<N>``, and ``SAC-state_<N>`` / ``DQN-state_<N>``
 for the reference agent on the true state), so ``tensorboard --logdir runs`` overlays their
 ``rollout/ep_rew_mean`` curves. Each is then evaluated with SB3's ``evaluate_policy`` on the same
-start states.
+start states; with ``eval_freq`` also every ``eval_freq`` env steps during training (SB3's
+``EvalCallback``, logged as ``eval/mean_reward``), which gives the evaluation return against env
+steps and against training seconds.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from collections.abc import Sequence
@@ -22,9 +25,11 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.vec_env import VecEnv
 
 import ccmbrl  # noqa: F401  (registers the ccmbrl/ env ids)
 from ccmbrl._atomic import atomic_open, atomic_path
@@ -37,8 +42,10 @@ __all__ = [
     "compare",
     "default_algos",
     "parse_algo_timesteps",
+    "plot_eval_curves",
     "plot_runs",
     "read_curves",
+    "summarise_seeds",
 ]
 
 #: Every name ``compare`` accepts. ``*-state`` agents see the base env's true state (MlpPolicy).
@@ -82,8 +89,10 @@ class ComparisonResult:
     :param total_timesteps: env steps each agent trained for (unless a row's ``timesteps`` says
         otherwise)
     :param rows: one dict per agent: ``algo``, ``observations`` (``"pixels"``/``"state"``),
-        ``timesteps``, ``mean_return``, ``std_return``, ``n_eval_episodes``, ``train_seconds``,
-        ``eval_seconds``, ``run_dir``
+        ``timesteps``, ``mean_return``, ``std_return``, ``returns`` (one per episode),
+        ``n_eval_episodes``, ``train_seconds``, ``eval_seconds``, ``run_dir``, and with
+        ``eval_freq`` a ``curve``: one dict per evaluation during training (``timesteps``,
+        ``train_seconds``, ``eval_seconds``, ``mean_return``, ``std_return``, ``returns``)
     :param tensorboard_log: the shared log root (``None``: none written)
     """
 
@@ -132,6 +141,81 @@ class ComparisonResult:
         with atomic_open(path) as f:
             json.dump(payload, f, indent=2)
 
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> ComparisonResult:
+        """Read a result written by :meth:`save` (plain JSON; nothing in it is executed).
+
+        :param path: a ``compare.json``
+        :return: the result
+        """
+        path = os.fspath(path)
+        try:
+            with open(path) as f:
+                payload = json.load(f)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path!r} is not JSON ({err}): pass a compare.json") from None
+        missing = {"env_id", "total_timesteps", "rows"} - set(payload)
+        if missing:
+            raise ValueError(
+                f"{path!r} lacks {sorted(missing)}: pass a file that ComparisonResult.save wrote"
+            )
+        return cls(
+            payload["env_id"],
+            int(payload["total_timesteps"]),
+            rows=list(payload["rows"]),
+            tensorboard_log=payload.get("tensorboard_log"),
+        )
+
+
+class _EvalCurve(BaseCallback):
+    """Every ``eval_freq`` env steps, SB3's ``evaluate_policy`` from the final evaluation's start
+    states, logged as ``eval/mean_reward`` and kept in :attr:`curve` with the training seconds spent
+    so far *without* these evaluations. Not SB3's ``EvalCallback``: that one keeps the episode
+    returns only by writing an ``.npz``, reseeds nothing (each point would start elsewhere), and its
+    evaluations count in the wall clock, where an MPC agent's planning episodes cost seconds each
+    and a policy's milliseconds, so a wall-time axis would compare evaluating, not training."""
+
+    def __init__(self, eval_env: VecEnv, eval_seed: int, eval_freq: int, n_eval_episodes: int):
+        super().__init__()
+        self.eval_env, self.eval_seed = eval_env, int(eval_seed)
+        self.eval_freq, self.n_eval_episodes = int(eval_freq), int(n_eval_episodes)
+        self.curve: list[dict[str, Any]] = []
+        self.eval_seconds = 0.0
+        self._start = 0.0
+
+    def _on_training_start(self) -> None:
+        self._start = time.perf_counter()
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.eval_freq != 0:
+            return True
+        start = time.perf_counter()
+        trained = start - self._start - self.eval_seconds
+        self.eval_env.seed(self.eval_seed)
+        returns, _ = evaluate_policy(
+            self.model,
+            self.eval_env,
+            n_eval_episodes=self.n_eval_episodes,
+            deterministic=True,
+            return_episode_rewards=True,
+        )
+        seconds = time.perf_counter() - start
+        self.eval_seconds += seconds
+        self.curve.append(
+            {
+                "timesteps": int(self.num_timesteps),
+                "train_seconds": float(trained),
+                "eval_seconds": float(seconds),
+                "mean_return": float(np.mean(returns)),
+                "std_return": float(np.std(returns)),
+                "returns": [float(r) for r in returns],
+            }
+        )
+        self.logger.record("eval/mean_reward", float(np.mean(returns)))
+        self.logger.record("eval/train_seconds", float(trained))
+        self.logger.dump(self.num_timesteps)
+        return True
+
 
 def compare(
     env_id: str = "ccmbrl/PixelPendulum-v1",
@@ -142,6 +226,7 @@ def compare(
     tensorboard_log: str | None = "runs",
     seed: int = 0,
     n_eval_episodes: int = 5,
+    eval_freq: int | None = None,
     mpc_kwargs: dict[str, Any] | None = None,
     sb3_kwargs: dict[str, dict[str, Any]] | None = None,
     env_kwargs: dict[str, Any] | None = None,
@@ -166,6 +251,10 @@ def compare(
     :param tensorboard_log: shared log root; each agent writes ``<root>/<algo>_<N>``
     :param seed: seed of every agent and of the evaluation start states
     :param n_eval_episodes: evaluation episodes per agent (deterministic actions)
+    :param eval_freq: also evaluate every ``eval_freq`` env steps during training, from the same
+        start states as the final evaluation (each row's ``curve``, and ``eval/mean_reward`` in
+        TensorBoard); the rows' ``train_seconds`` then leave these evaluations out. ``None``: only
+        the final evaluation
     :param mpc_kwargs: extra ``MPCAgent`` arguments (e.g. ``dict(beta=0.5, planner="mppi")``);
         by default ``learning_starts`` and ``train_freq`` are scaled to the budget
     :param sb3_kwargs: extra arguments per SB3 agent, e.g. ``{"PPO": dict(n_steps=512)}``
@@ -181,6 +270,11 @@ def compare(
         raise ValueError(f"total_timesteps={total_timesteps!r} must be an integer >= 2")
     if not isinstance(n_eval_episodes, (int, np.integer)) or n_eval_episodes < 1:
         raise ValueError(f"n_eval_episodes={n_eval_episodes!r} must be an integer >= 1")
+    if eval_freq is not None and (not isinstance(eval_freq, (int, np.integer)) or eval_freq < 1):
+        raise ValueError(
+            f"eval_freq={eval_freq!r} must be an integer >= 1 (env steps between evaluations) "
+            "or None for the final evaluation only"
+        )
     probe = gym.make(env_id)
     try:
         state_env_id = base_env_id(probe)
@@ -232,6 +326,16 @@ def compare(
             env_kwargs,
             pixel,
         )
+        on_state = algo.endswith("-state")
+        eval_env = make_vec_env(
+            state_env_id if on_state else env_id, n_envs=1, env_kwargs=env_kwargs
+        )
+        eval_seed = seed + 10_000  # the same start states for every agent
+        curve = (
+            None
+            if eval_freq is None
+            else _EvalCurve(eval_env, eval_seed, int(eval_freq), int(n_eval_episodes))
+        )
         start = time.perf_counter()
         # log_interval=1: every agent logs at every episode end (or PPO rollout), so curves overlay
         agent.learn(
@@ -239,22 +343,24 @@ def compare(
             log_interval=1,
             tb_log_name=algo,
             progress_bar=progress_bar,
+            callback=curve,
         )
-        train_seconds = time.perf_counter() - start
-        on_state = algo.endswith("-state")
-        eval_env = make_vec_env(
-            state_env_id if on_state else env_id, n_envs=1, env_kwargs=env_kwargs
-        )
-        eval_env.seed(seed + 10_000)  # the same start states for every agent
-        start = time.perf_counter()
-        returns, _ = evaluate_policy(
-            agent,
-            eval_env,
-            n_eval_episodes=n_eval_episodes,
-            deterministic=True,
-            return_episode_rewards=True,
-        )
-        eval_seconds = time.perf_counter() - start
+        train_seconds = time.perf_counter() - start - (0.0 if curve is None else curve.eval_seconds)
+        last = curve.curve[-1] if curve is not None and curve.curve else None
+        if last is not None and last["timesteps"] == agent.num_timesteps:
+            # the curve's last point was this evaluation: the same starts, the same policy
+            returns, eval_seconds = last["returns"], last["eval_seconds"]
+        else:
+            eval_env.seed(eval_seed)
+            start = time.perf_counter()
+            returns, _ = evaluate_policy(
+                agent,
+                eval_env,
+                n_eval_episodes=n_eval_episodes,
+                deterministic=True,
+                return_episode_rewards=True,
+            )
+            eval_seconds = time.perf_counter() - start
         result.rows.append(
             {
                 "algo": algo,
@@ -262,10 +368,12 @@ def compare(
                 "timesteps": int(agent.num_timesteps),
                 "mean_return": float(np.mean(returns)),
                 "std_return": float(np.std(returns)),
+                "returns": [float(r) for r in returns],
                 "n_eval_episodes": int(n_eval_episodes),
                 "train_seconds": float(train_seconds),
                 "eval_seconds": float(eval_seconds),
                 "run_dir": agent.logger.get_dir() if tensorboard_log is not None else None,
+                **({} if curve is None else {"curve": curve.curve}),
             }
         )
         eval_env.close()
@@ -293,6 +401,152 @@ def parse_algo_timesteps(items: Sequence[str]) -> dict[str, int]:
 _X_AXES = ("steps", "seconds")
 
 
+def _panels(x: str | Sequence[str]) -> tuple[tuple[str, ...], Any, Any]:
+    """One matplotlib panel per x axis (``"steps"``, ``"seconds"``): ``(axes_x, figure, axes)``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    axes_x = (x,) if isinstance(x, str) else tuple(x)
+    if not axes_x or any(a not in _X_AXES for a in axes_x):
+        raise ValueError(f"x={x!r} must be 'steps', 'seconds' or a sequence of them")
+    fig, axs = plt.subplots(1, len(axes_x), figsize=(7 * len(axes_x), 4), squeeze=False)
+    return axes_x, fig, axs[0]
+
+
+def _save_panels(
+    fig: Any, axs: Any, axes_x: tuple[str, ...], seconds: str, ylabel: str, title: str, path: Any
+) -> None:
+    import matplotlib.pyplot as plt
+
+    for ax, axis in zip(axs, axes_x):
+        ax.set_xlabel("env steps" if axis == "steps" else seconds)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    out = os.fspath(path)
+    try:
+        with atomic_path(out, suffix=os.path.splitext(out)[1]) as tmp:
+            fig.savefig(tmp, dpi=120)
+    finally:
+        plt.close(fig)
+
+
+def _as_results(results: Sequence[ComparisonResult | str | os.PathLike]) -> list[ComparisonResult]:
+    out = [r if isinstance(r, ComparisonResult) else ComparisonResult.load(r) for r in results]
+    if not out:
+        raise ValueError("results is empty: pass one ComparisonResult (or compare.json) per seed")
+    envs = {r.env_id for r in out}
+    if len(envs) > 1:
+        raise ValueError(f"results mix envs {sorted(envs)}: summarise one env at a time")
+    return out
+
+
+def _by_algo(results: list[ComparisonResult]) -> dict[str, list[dict[str, Any]]]:
+    rows: dict[str, list[dict[str, Any]]] = {}
+    for result in results:
+        for row in result.rows:
+            rows.setdefault(row["algo"], []).append(row)
+    return rows
+
+
+def summarise_seeds(
+    results: Sequence[ComparisonResult | str | os.PathLike],
+    *,
+    at_seconds: float | None = None,
+    level: float = 0.95,
+) -> dict[str, dict[str, Any]]:
+    """Summarise one comparison run once per seed: per agent, the IQM of every final evaluation
+    episode, the IQM of the seed means with its bootstrap interval, the worst seed and the
+    training seconds; with ``at_seconds`` also the evaluation return each seed had reached by then.
+
+    :param results: one :class:`ComparisonResult` (or the path of its ``compare.json``) per seed,
+        all of one env
+    :param at_seconds: training seconds at which to read each seed's ``curve`` (runs made with
+        ``eval_freq``; without one, the final evaluation at the row's ``train_seconds``): its last
+        evaluation at or before that time, e.g. another agent's median training time for an
+        equal-wall-time comparison
+    :param level: confidence level of the intervals (:func:`ccmbrl.stats.iqm_ci`)
+    :return: ``{algo: {"seeds", "seed_means", "iqm_episodes", "iqm_seed_means" (point, low,
+        high), "worst_seed", "train_seconds" (per seed), "median_train_seconds", "timesteps"}}``
+        and, with ``at_seconds``, ``"at_seconds"``: ``{"seconds", "seed_means", "timesteps",
+        "iqm_seed_means"}`` (a seed with no evaluation by then counts as ``nan``)
+    """
+    from ccmbrl.stats import iqm, iqm_ci
+
+    out: dict[str, dict[str, Any]] = {}
+    for algo, rows in _by_algo(_as_results(results)).items():
+        means = [float(r["mean_return"]) for r in rows]
+        episodes = [x for r in rows for x in r.get("returns", [])]
+        seconds = [float(r["train_seconds"]) for r in rows]
+        summary: dict[str, Any] = {
+            "seeds": len(rows),
+            "seed_means": means,
+            "iqm_episodes": float(iqm(np.asarray(episodes))) if episodes else math.nan,
+            "iqm_seed_means": iqm_ci(means, level=level),
+            "worst_seed": float(min(means)),
+            "train_seconds": seconds,
+            "median_train_seconds": float(np.median(seconds)),
+            "timesteps": sorted({int(r["timesteps"]) for r in rows}),
+        }
+        if at_seconds is not None:
+            reached, steps = [], []
+            for r in rows:
+                curve = r.get("curve") or [r]  # no curve: the final evaluation only
+                points = [p for p in curve if p["train_seconds"] <= at_seconds]
+                reached.append(points[-1]["mean_return"] if points else math.nan)
+                steps.append(points[-1]["timesteps"] if points else 0)
+            summary["at_seconds"] = {
+                "seconds": float(at_seconds),
+                "seed_means": reached,
+                "timesteps": steps,
+                "iqm_seed_means": iqm_ci(reached, level=level),
+            }
+        out[algo] = summary
+    return out
+
+
+def plot_eval_curves(
+    results: Sequence[ComparisonResult | str | os.PathLike],
+    path: str | os.PathLike,
+    *,
+    x: str | Sequence[str] = ("steps", "seconds"),
+    title: str | None = None,
+) -> list[str]:
+    """Draw the evaluation return of every agent over several seeds against env steps and/or
+    training seconds: one thin line per seed, the median over seeds bold. A row without a
+    ``curve`` (trained without ``eval_freq``) is one point per seed, its final evaluation.
+
+    :param results: one :class:`ComparisonResult` (or its ``compare.json`` path) per seed
+    :param path: image file to write, atomically
+    :param x: ``"steps"``, ``"seconds"`` (training seconds, evaluations left out) or both
+    :param title: figure title (default: the env id and the number of seeds)
+    :return: the agents drawn
+    """
+    loaded = _as_results(results)
+    axes_x, fig, axs = _panels(x)
+    key = {"steps": "timesteps", "seconds": "train_seconds"}
+    by_algo = _by_algo(loaded)
+    for i, (algo, rows) in enumerate(by_algo.items()):
+        color = f"C{i}"
+        curves = [r.get("curve") or [r] for r in rows]  # no curve: the final evaluation only
+        n = min(len(c) for c in curves)
+        for ax, axis in zip(axs, axes_x):
+            for c in curves:
+                ax.plot([p[key[axis]] for p in c], [p["mean_return"] for p in c], color=color,
+                        alpha=0.25, lw=0.8, marker="." if len(c) == 1 else None)  # fmt: skip
+            xs = np.median([[p[key[axis]] for p in c[:n]] for c in curves], axis=0)
+            ys = np.median([[p["mean_return"] for p in c[:n]] for c in curves], axis=0)
+            ax.plot(xs, ys, color=color, lw=2.2, marker="o", ms=4,
+                    label=f"{algo} (median of {len(rows)} seeds)")  # fmt: skip
+    title = title or f"{loaded[0].env_id}: evaluation return, {len(loaded)} runs"
+    _save_panels(fig, axs, axes_x, "training wall time (s)", "evaluation return", title, path)
+    return list(by_algo)
+
+
 def plot_runs(
     tensorboard_log: str | os.PathLike,
     path: str | os.PathLike,
@@ -314,32 +568,12 @@ def plot_runs(
         ``("steps", "seconds")`` for one panel each
     :return: the run names drawn
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    axes_x = (x,) if isinstance(x, str) else tuple(x)
-    if not axes_x or any(a not in _X_AXES for a in axes_x):
-        raise ValueError(f"x={x!r} must be 'steps', 'seconds' or a sequence of them")
     curves = read_curves(tensorboard_log, tag=tag, runs=runs)
-    fig, axs = plt.subplots(1, len(axes_x), figsize=(7 * len(axes_x), 4), squeeze=False)
+    axes_x, fig, axs = _panels(x)
     for name, curve in curves.items():
-        for ax, axis in zip(axs[0], axes_x):
+        for ax, axis in zip(axs, axes_x):
             ax.plot(curve[axis], curve["values"], marker=".", label=name)
-    for ax, axis in zip(axs[0], axes_x):
-        ax.set_xlabel("env steps" if axis == "steps" else "wall time (s)")
-        ax.set_ylabel(tag)
-        ax.grid(alpha=0.3)
-        ax.legend()
-    fig.suptitle(title or tag)
-    fig.tight_layout()
-    out = os.fspath(path)
-    try:
-        with atomic_path(out, suffix=os.path.splitext(out)[1]) as tmp:
-            fig.savefig(tmp, dpi=120)
-    finally:
-        plt.close(fig)
+    _save_panels(fig, axs, axes_x, "wall time (s)", tag, title or tag, path)
     return list(curves)
 
 

@@ -37,6 +37,9 @@ def main() -> None:
     )
     parser.add_argument("--log", default="runs", help="TensorBoard root shared by every agent")
     parser.add_argument("--eval-episodes", type=int, default=5)
+    parser.add_argument(
+        "--eval-freq", type=int, default=None, help="also evaluate every N env steps (curves)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--planner-samples", type=int, default=None, help="MPC's CEM samples")
     parser.add_argument("--planner-iterations", type=int, default=None, help="MPC's CEM iterations")
@@ -78,6 +81,7 @@ def main() -> None:
         tensorboard_log=args.log,
         seed=args.seed,
         n_eval_episodes=args.eval_episodes,
+        eval_freq=args.eval_freq,
         mpc_kwargs=mpc_kwargs or None,
         sb3_kwargs=args.sb3_kwargs,
         progress_bar=args.progress_bar,

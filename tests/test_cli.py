@@ -341,19 +341,23 @@ def test_run_refuses_a_spec_with_an_unknown_key(capsys, tmp_path):
 
 
 def test_compare_writes_table_runs_and_curves(capsys, tmp_path):
-    """``ccmbrl compare`` passes per-agent budgets, MPC and env arguments, and draws curves.png."""
+    """``ccmbrl compare`` passes per-agent budgets, MPC and env arguments and the evaluation
+    frequency, and draws curves.png and eval_curves.png."""
     planner = json.dumps({"num_samples": 16, "num_elites": 4, "iterations": 1})
     code, out, err = run(
         capsys, "compare", "--env", "Pendulum-v1", "--env-kwarg", "max_episode_steps=16",
         "--algos", "MPC,PPO", "--timesteps", "48", "--algo-timesteps", "MPC=32",
         "--mpc-kwarg", "horizon=3", "--mpc-kwarg", f"planner_kwargs={planner}",
         "--mpc-kwarg", "n_epochs=1", "--episodes", "2", "--out", str(tmp_path / "c"), "-q",
+        "--eval-freq", "16",
     )  # fmt: skip
     assert code == 0, err
     saved = json.loads((tmp_path / "c" / "compare.json").read_text())
     assert [(r["algo"], r["timesteps"]) for r in saved["rows"]] == [("MPC", 32), ("PPO", 48)]
+    assert [len(r["curve"]) for r in saved["rows"]] == [2, 3]  # every 16 steps
     assert (tmp_path / "c" / "curves.png").stat().st_size > 1000
-    assert "curves.png" in out
+    assert (tmp_path / "c" / "eval_curves.png").stat().st_size > 1000
+    assert "curves.png" in out and "eval_curves.png" in out
 
 
 @pytest.mark.parametrize(

@@ -13,8 +13,10 @@ from ccmbrl.compare import (
     ComparisonResult,
     compare,
     default_algos,
+    plot_eval_curves,
     plot_runs,
     read_curves,
+    summarise_seeds,
 )
 
 PENDULUM = "ccmbrl/PixelPendulum-v1"
@@ -88,6 +90,100 @@ def test_compare_state_env_tiny(tmp_path) -> None:
     table = result.to_markdown()
     assert "| MPC | state | 32 |" in table and "| SAC | state | 48 |" in table
     assert set(plot_runs(root, tmp_path / "curves.png")) == {"MPC_1", "PPO_1", "SAC_1"}
+
+
+def test_compare_eval_curve_same_starts_and_training_seconds(tmp_path) -> None:
+    """``eval_freq``: evaluations during training from the final evaluation's starts; the last one
+    is the final evaluation, and the rows' training seconds leave the evaluations out."""
+    result = compare(
+        "Pendulum-v1",
+        48,
+        algos=("MPC", "SAC"),
+        algo_timesteps={"MPC": 32},
+        tensorboard_log=str(tmp_path / "runs"),
+        n_eval_episodes=2,
+        eval_freq=16,
+        mpc_kwargs=TINY_MPC,
+        # no gradient step before 1,000 steps: SAC's deterministic policy stays its initial one
+        sb3_kwargs={"SAC": dict(learning_starts=1000)},
+        env_kwargs=dict(max_episode_steps=16),
+        device="cpu",
+        print_table=False,
+    )
+    mpc, sac = result.rows
+    assert [p["timesteps"] for p in mpc["curve"]] == [16, 32]
+    assert [p["timesteps"] for p in sac["curve"]] == [16, 32, 48]
+    # a fixed policy from reseeded starts returns the same episodes at every point
+    assert sac["curve"][0]["returns"] == sac["curve"][1]["returns"] == sac["curve"][2]["returns"]
+    for row in (mpc, sac):
+        curve = row["curve"]
+        assert row["returns"] == curve[-1]["returns"]  # the last point is the final evaluation
+        assert row["mean_return"] == pytest.approx(np.mean(curve[-1]["returns"]))
+        seconds = [p["train_seconds"] for p in curve]
+        assert seconds == sorted(seconds) and 0.0 <= seconds[0] <= row["train_seconds"]
+        assert all(p["eval_seconds"] > 0.0 for p in curve)
+    curves = read_curves(tmp_path / "runs", tag="eval/mean_reward")
+    np.testing.assert_array_equal(curves["SAC_1"]["steps"], [16, 32, 48])
+    np.testing.assert_allclose(curves["SAC_1"]["values"], [p["mean_return"] for p in sac["curve"]])
+    with pytest.raises(ValueError, match="eval_freq=0 must be an integer >= 1"):
+        compare("Pendulum-v1", 10, algos=("PPO",), eval_freq=0, tensorboard_log=None)
+
+
+def _seed_result(seed: int, env_id: str = "Pendulum-v1") -> ComparisonResult:
+    """A stand-in for one seed's run: SAC with a curve, MPC with its final evaluation only."""
+    sac_curve = [
+        {"timesteps": 500 * (i + 1), "train_seconds": 100.0 * (i + 1), "eval_seconds": 1.0,
+         "mean_return": -1000.0 + 100.0 * i + seed, "std_return": 0.0, "returns": []}
+        for i in range(4)
+    ]  # fmt: skip
+    rows = [
+        {"algo": "MPC", "observations": "state", "timesteps": 2000, "mean_return": -200.0 - seed,
+         "std_return": 1.0, "returns": [-200.0 - seed] * 2, "n_eval_episodes": 2,
+         "train_seconds": 250.0 + seed, "eval_seconds": 9.0, "run_dir": None},
+        {"algo": "SAC", "observations": "state", "timesteps": 2000,
+         "mean_return": sac_curve[-1]["mean_return"], "std_return": 0.0, "returns": [-700.0] * 2,
+         "n_eval_episodes": 2, "train_seconds": 400.0, "eval_seconds": 1.0, "run_dir": None,
+         "curve": sac_curve},
+    ]  # fmt: skip
+    return ComparisonResult(env_id, 2000, rows=rows)
+
+
+def test_summarise_seeds_and_plot_eval_curves(tmp_path) -> None:
+    paths = []
+    for seed in range(3):
+        _seed_result(seed).save(tmp_path / f"s{seed}.json")
+        paths.append(tmp_path / f"s{seed}.json")
+    assert ComparisonResult.load(paths[1]).rows[0]["mean_return"] == -201.0
+    summary = summarise_seeds(paths, at_seconds=251.0)  # paths or results alike
+    mpc, sac = summary["MPC"], summary["SAC"]
+    assert mpc["seeds"] == 3 and mpc["seed_means"] == [-200.0, -201.0, -202.0]
+    assert mpc["worst_seed"] == -202.0 and mpc["median_train_seconds"] == 251.0
+    assert mpc["iqm_episodes"] == pytest.approx(-201.0)
+    point, low, high = mpc["iqm_seed_means"]
+    assert low <= point <= high and point == pytest.approx(-201.0)
+    # by 251 s SAC's every seed had been evaluated at 200 s (1,000 steps), not at 300 s
+    assert sac["at_seconds"]["timesteps"] == [1000, 1000, 1000]
+    assert sac["at_seconds"]["seed_means"] == [-900.0, -899.0, -898.0]
+    # no curve: the final evaluation, reached by 251 s on seeds 0 and 1 (250, 251 s), not on 2
+    np.testing.assert_array_equal(mpc["at_seconds"]["seed_means"], [-200.0, -201.0, np.nan])
+    early = summarise_seeds([_seed_result(0)], at_seconds=50.0)["SAC"]["at_seconds"]
+    assert np.isnan(early["seed_means"][0]) and early["timesteps"] == [0]
+
+    assert plot_eval_curves(paths, tmp_path / "eval.png") == ["MPC", "SAC"]
+    assert (tmp_path / "eval.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="results is empty"):
+        summarise_seeds([])
+    with pytest.raises(ValueError, match="results mix envs"):
+        summarise_seeds([_seed_result(0), _seed_result(1, env_id="CartPole-v1")])
+    with pytest.raises(ValueError, match="x='minutes' must be"):
+        plot_eval_curves(paths, tmp_path / "x.png", x="minutes")
+    assert not (tmp_path / "x.png").exists()
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ValueError, match="is not JSON"):
+        ComparisonResult.load(tmp_path / "bad.json")
+    (tmp_path / "other.json").write_text('{"rows": []}')
+    with pytest.raises(ValueError, match="lacks \\['env_id', 'total_timesteps'\\]"):
+        ComparisonResult.load(tmp_path / "other.json")
 
 
 def test_compare_state_env_uses_mlp(tmp_path) -> None:

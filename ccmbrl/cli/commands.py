@@ -339,7 +339,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     """``ccmbrl compare``: MPC agent vs SB3 model-free agents (:func:`ccmbrl.compare.compare`);
     writes ``compare.json``, the TensorBoard runs and ``curves.png`` (return against env steps and
     against wall time)."""
-    from ccmbrl.compare import compare, parse_algo_timesteps, plot_runs
+    from ccmbrl.compare import compare, parse_algo_timesteps, plot_eval_curves, plot_runs
 
     env_id = check_env_id(args.env)
     out = check_out_dir(args.out)
@@ -362,6 +362,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             tensorboard_log=str(out / "runs"),
             seed=args.seed,
             n_eval_episodes=args.episodes,
+            eval_freq=args.eval_freq,
             mpc_kwargs=mpc_kwargs,
             env_kwargs=env_kwargs,
             progress_bar=not args.quiet,
@@ -373,8 +374,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
     runs = [os.path.basename(r["run_dir"].rstrip("/")) for r in result.rows]
     plot_runs(out / "runs", out / "curves.png", runs=runs, x=("steps", "seconds"),
               title=f"{env_id}: rollout/ep_rew_mean")  # fmt: skip
+    written = [out / "compare.json", out / "curves.png"]
+    if args.eval_freq is not None:
+        plot_eval_curves([result], out / "eval_curves.png")
+        written.append(out / "eval_curves.png")
     print(
-        f"\nwritten: {out / 'compare.json'}, {out / 'curves.png'}; "
+        f"\nwritten: {', '.join(map(str, written))}; "
         f"TensorBoard: tensorboard --logdir {out / 'runs'}"
     )
     return 0

@@ -353,6 +353,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="MPCAgent argument, repeatable, values parsed as JSON (e.g. refit_growth=1.5)",
     )
     sp.add_argument("--episodes", type=int, default=5, help="evaluation episodes per agent")
+    sp.add_argument(
+        "--eval-freq",
+        type=int,
+        metavar="STEPS",
+        help="also evaluate every STEPS env steps during training (eval curves in compare.json "
+        "and eval_curves.png; train seconds then leave these evaluations out)",
+    )
     sp.add_argument("--seed", type=int, default=0, help="seed of every agent and evaluation")
     sp.add_argument("--out", default="compare_out", help="output folder")
     return p
