@@ -1,7 +1,8 @@
 """Summarise ``ccmbrl compare`` runs made once per seed: per agent, the IQM of the final evaluation
 episodes, the IQM of the seed means with its bootstrap interval, the worst seed and the training
 seconds; at equal env steps (each curve point) and at equal wall time (every agent's curve read at
-the median training time of the agent named by ``--at-seconds-of``), and one figure of the
+the longest training time of the agent named by ``--at-seconds-of``, when all its seeds had
+finished), and one figure of the
 evaluation curves against env steps and training seconds (``ccmbrl.compare.plot_eval_curves``).
 
 python benchmarks/experiments/compare_seeds.py out/s*/compare.json --at-seconds-of MPC \
@@ -23,7 +24,11 @@ def _ci(point_low_high: tuple[float, float, float]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("results", nargs="+", help="one compare.json per seed")
-    parser.add_argument("--at-seconds-of", default=None, help="agent whose median time to use")
+    parser.add_argument(
+        "--at-seconds-of",
+        default=None,
+        help="agent whose longest training time to read every curve at",
+    )
     parser.add_argument("--figure", default=None, help="write the evaluation curves here")
     args = parser.parse_args()
 
@@ -33,7 +38,7 @@ def main() -> None:
     if args.at_seconds_of is not None:
         if args.at_seconds_of not in summary:
             parser.error(f"--at-seconds-of {args.at_seconds_of!r}: agents are {sorted(summary)}")
-        at = summary[args.at_seconds_of]["median_train_seconds"]
+        at = max(summary[args.at_seconds_of]["train_seconds"])
         summary = summarise_seeds(results, at_seconds=at)
 
     print(f"{results[0].env_id}, {len(results)} runs\n")
@@ -53,7 +58,7 @@ def main() -> None:
         cells = [f"{steps}: {_ci(iqm_ci(means))}" for steps, means in sorted(rows.items())]
         print(f"- {algo}: " + "; ".join(cells))
     if at is not None:
-        print(f"\nequal wall time ({at:.0f} s of training, {args.at_seconds_of}'s median):\n")
+        print(f"\nequal wall time ({at:.0f} s of training, {args.at_seconds_of}'s slowest seed):\n")
         for algo, s in summary.items():
             a = s["at_seconds"]
             steps = [t for t in a["timesteps"] if t]
