@@ -15,6 +15,7 @@ steps and against training seconds.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -91,8 +92,9 @@ class ComparisonResult:
     :param rows: one dict per agent: ``algo``, ``observations`` (``"pixels"``/``"state"``),
         ``timesteps``, ``mean_return``, ``std_return``, ``returns`` (one per episode),
         ``n_eval_episodes``, ``train_seconds``, ``eval_seconds``, ``run_dir``, and with
-        ``eval_freq`` a ``curve``: one dict per evaluation during training (``timesteps``,
-        ``train_seconds``, ``eval_seconds``, ``mean_return``, ``std_return``, ``returns``)
+        ``eval_freq`` a ``curve``: one dict per evaluation during training and the final one
+        (``timesteps``, ``train_seconds``, ``eval_seconds``, ``mean_return``, ``std_return``,
+        ``returns``)
     :param tensorboard_log: the shared log root (``None``: none written)
     """
 
@@ -167,18 +169,39 @@ class ComparisonResult:
         )
 
 
+def _evaluate_from(
+    policy: Any, eval_env: VecEnv, eval_seed: int, n_eval_episodes: int
+) -> tuple[list[float], float]:
+    """SB3's ``evaluate_policy`` (deterministic actions) from the start states ``eval_seed`` gives;
+    returns the episode returns and the seconds it took."""
+    start = time.perf_counter()
+    eval_env.seed(eval_seed)
+    returns, _ = evaluate_policy(
+        policy,
+        eval_env,
+        n_eval_episodes=n_eval_episodes,
+        deterministic=True,
+        return_episode_rewards=True,
+    )
+    return [float(r) for r in returns], time.perf_counter() - start
+
+
 class _EvalCurve(BaseCallback):
     """Every ``eval_freq`` env steps, SB3's ``evaluate_policy`` from the final evaluation's start
     states, logged as ``eval/mean_reward`` and kept in :attr:`curve` with the training seconds spent
-    so far *without* these evaluations. Not SB3's ``EvalCallback``: that one keeps the episode
+    so far *without* these evaluations; :meth:`evaluate` adds the final evaluation after ``learn``
+    as the last point. Not SB3's ``EvalCallback``: that one keeps the episode
     returns only by writing an ``.npz``, reseeds nothing (each point would start elsewhere), and its
     evaluations count in the wall clock, where an MPC agent's planning episodes cost seconds each
     and a policy's milliseconds, so a wall-time axis would compare evaluating, not training."""
 
-    def __init__(self, eval_env: VecEnv, eval_seed: int, eval_freq: int, n_eval_episodes: int):
+    def __init__(
+        self, eval_env: VecEnv, eval_seed: int, eval_freq: int, n_eval_episodes: int, until: int
+    ):
         super().__init__()
         self.eval_env, self.eval_seed = eval_env, int(eval_seed)
         self.eval_freq, self.n_eval_episodes = int(eval_freq), int(n_eval_episodes)
+        self.until = int(until)
         self.curve: list[dict[str, Any]] = []
         self.eval_seconds = 0.0
         self._start = 0.0
@@ -187,34 +210,35 @@ class _EvalCurve(BaseCallback):
         self._start = time.perf_counter()
 
     def _on_step(self) -> bool:
-        if self.n_calls % self.eval_freq != 0:
-            return True
-        start = time.perf_counter()
-        trained = start - self._start - self.eval_seconds
-        self.eval_env.seed(self.eval_seed)
-        returns, _ = evaluate_policy(
-            self.model,
-            self.eval_env,
-            n_eval_episodes=self.n_eval_episodes,
-            deterministic=True,
-            return_episode_rewards=True,
-        )
-        seconds = time.perf_counter() - start
-        self.eval_seconds += seconds
-        self.curve.append(
-            {
-                "timesteps": int(self.num_timesteps),
-                "train_seconds": float(trained),
-                "eval_seconds": float(seconds),
-                "mean_return": float(np.mean(returns)),
-                "std_return": float(np.std(returns)),
-                "returns": [float(r) for r in returns],
-            }
-        )
-        self.logger.record("eval/mean_reward", float(np.mean(returns)))
-        self.logger.record("eval/train_seconds", float(trained))
-        self.logger.dump(self.num_timesteps)
+        # the step that ends the budget is left to the final evaluation after learn: SB3's
+        # off-policy agents take their last gradient steps after this callback
+        if self.n_calls % self.eval_freq == 0 and self.num_timesteps < self.until:
+            trained = time.perf_counter() - self._start - self.eval_seconds
+            # a copy of the policy acts: an MPC agent's own planner would restart its generator
+            # and forget its warm starts at the evaluation's episode starts, so the training after
+            # an evaluation would differ from the same seed's run without one
+            self.evaluate(copy.deepcopy(self.model.policy), trained)
         return True
+
+    def evaluate(self, policy: Any, trained: float) -> dict[str, Any]:
+        """Evaluate ``policy``, add the point to :attr:`curve` and to the logger; return it."""
+        returns, seconds = _evaluate_from(
+            policy, self.eval_env, self.eval_seed, self.n_eval_episodes
+        )
+        self.eval_seconds += seconds
+        point = {
+            "timesteps": int(self.model.num_timesteps),
+            "train_seconds": float(trained),
+            "eval_seconds": float(seconds),
+            "mean_return": float(np.mean(returns)),
+            "std_return": float(np.std(returns)),
+            "returns": returns,
+        }
+        self.curve.append(point)
+        self.logger.record("eval/mean_reward", point["mean_return"])
+        self.logger.record("eval/train_seconds", point["train_seconds"])
+        self.logger.dump(point["timesteps"])
+        return point
 
 
 def compare(
@@ -253,8 +277,9 @@ def compare(
     :param n_eval_episodes: evaluation episodes per agent (deterministic actions)
     :param eval_freq: also evaluate every ``eval_freq`` env steps during training, from the same
         start states as the final evaluation (each row's ``curve``, and ``eval/mean_reward`` in
-        TensorBoard); the rows' ``train_seconds`` then leave these evaluations out. ``None``: only
-        the final evaluation
+        TensorBoard), each through a copy of the policy so that training goes on as without
+        them; the final evaluation, after ``learn``, is the curve's last point, and the rows'
+        ``train_seconds`` leave these evaluations out. ``None``: only the final evaluation
     :param mpc_kwargs: extra ``MPCAgent`` arguments (e.g. ``dict(beta=0.5, planner="mppi")``);
         by default ``learning_starts`` and ``train_freq`` are scaled to the budget
     :param sb3_kwargs: extra arguments per SB3 agent, e.g. ``{"PPO": dict(n_steps=512)}``
@@ -334,7 +359,7 @@ def compare(
         curve = (
             None
             if eval_freq is None
-            else _EvalCurve(eval_env, eval_seed, int(eval_freq), int(n_eval_episodes))
+            else _EvalCurve(eval_env, eval_seed, int(eval_freq), int(n_eval_episodes), steps)
         )
         start = time.perf_counter()
         # log_interval=1: every agent logs at every episode end (or PPO rollout), so curves overlay
@@ -346,21 +371,11 @@ def compare(
             callback=curve,
         )
         train_seconds = time.perf_counter() - start - (0.0 if curve is None else curve.eval_seconds)
-        last = curve.curve[-1] if curve is not None and curve.curve else None
-        if last is not None and last["timesteps"] == agent.num_timesteps:
-            # the curve's last point was this evaluation: the same starts, the same policy
+        if curve is not None:  # the final evaluation is the curve's last point
+            last = curve.evaluate(agent, train_seconds)
             returns, eval_seconds = last["returns"], last["eval_seconds"]
         else:
-            eval_env.seed(eval_seed)
-            start = time.perf_counter()
-            returns, _ = evaluate_policy(
-                agent,
-                eval_env,
-                n_eval_episodes=n_eval_episodes,
-                deterministic=True,
-                return_episode_rewards=True,
-            )
-            eval_seconds = time.perf_counter() - start
+            returns, eval_seconds = _evaluate_from(agent, eval_env, eval_seed, n_eval_episodes)
         result.rows.append(
             {
                 "algo": algo,

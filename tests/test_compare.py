@@ -7,10 +7,13 @@ import os
 
 import numpy as np
 import pytest
+from stable_baselines3.common.env_util import make_vec_env
 
+from ccmbrl.agents import MPCAgent
 from ccmbrl.compare import (
     ALGOS,
     ComparisonResult,
+    _EvalCurve,  # the curve's callback (its effect on training)
     compare,
     default_algos,
     plot_eval_curves,
@@ -127,6 +130,44 @@ def test_compare_eval_curve_same_starts_and_training_seconds(tmp_path) -> None:
     np.testing.assert_allclose(curves["SAC_1"]["values"], [p["mean_return"] for p in sac["curve"]])
     with pytest.raises(ValueError, match="eval_freq=0 must be an integer >= 1"):
         compare("Pendulum-v1", 10, algos=("PPO",), eval_freq=0, tensorboard_log=None)
+
+
+def test_evaluations_leave_training_and_the_final_policy_as_they_were(tmp_path) -> None:
+    """A run with ``eval_freq`` trains what the same seed's run without one trains, and its final
+    row evaluates the final policy (SB3's SAC takes its last gradient step after the last step's
+    callback; an MPC agent's planner would restart at the evaluation's episode starts)."""
+    mpc_kwargs = {**TINY_MPC, "learning_starts": 8, "train_freq": 8}
+    runs = [
+        compare(
+            "Pendulum-v1",
+            40,
+            algos=("MPC", "SAC"),
+            tensorboard_log=None,
+            n_eval_episodes=1,
+            eval_freq=freq,
+            mpc_kwargs=mpc_kwargs,
+            sb3_kwargs={"SAC": dict(learning_starts=8, batch_size=8)},
+            env_kwargs=dict(max_episode_steps=16),
+            device="cpu",
+            print_table=False,
+        )
+        for freq in (None, 20)
+    ]
+    for plain, curved in zip(*(r.rows for r in runs)):
+        assert plain["returns"] == curved["returns"], plain["algo"]
+        assert [p["timesteps"] for p in curved["curve"]] == [20, 40]
+
+    # the planner's state: the actions taken after an evaluation in mid-episode (step 20 of
+    # 16-step episodes) are the actions taken without it
+    actions = []
+    for freq in (None, 20):
+        env = make_vec_env("Pendulum-v1", n_envs=1, seed=0, env_kwargs=dict(max_episode_steps=16))
+        agent = MPCAgent("auto", env, seed=0, **mpc_kwargs)
+        eval_env = make_vec_env("Pendulum-v1", n_envs=1, env_kwargs=dict(max_episode_steps=16))
+        curve = None if freq is None else _EvalCurve(eval_env, 10_000, freq, 1, until=40)
+        agent.learn(40, callback=curve)
+        actions.append(np.asarray(agent.buffer_dataset().td["action"]))
+    np.testing.assert_array_equal(actions[0], actions[1])
 
 
 def _seed_result(seed: int, env_id: str = "Pendulum-v1") -> ComparisonResult:
