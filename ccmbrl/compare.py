@@ -8,9 +8,9 @@ Every agent trains for the same number of env steps into one ``tensorboard_log``
 ``MPC_<N>``, ``PPO_<N>``, ``SAC_<N>`` / ``DQN_<N>``, and ``SAC-state_<N>`` / ``DQN-state_<N>``
 for the reference agent on the true state), so ``tensorboard --logdir runs`` overlays their
 ``rollout/ep_rew_mean`` curves. Each is then evaluated with SB3's ``evaluate_policy`` on the same
-start states; with ``eval_freq`` also every ``eval_freq`` env steps during training (SB3's
-``EvalCallback``, logged as ``eval/mean_reward``), which gives the evaluation return against env
-steps and against training seconds.
+start states; with ``eval_freq`` also every ``eval_freq`` env steps during training (from those
+starts, through a copy of the policy, logged as ``eval/mean_reward``), which gives the
+evaluation return against env steps and against training seconds.
 """
 
 from __future__ import annotations
@@ -482,8 +482,8 @@ def summarise_seeds(
         all of one env
     :param at_seconds: training seconds at which to read each seed's ``curve`` (runs made with
         ``eval_freq``; without one, the final evaluation at the row's ``train_seconds``): its last
-        evaluation at or before that time, e.g. another agent's median training time for an
-        equal-wall-time comparison
+        evaluation at or before that time, e.g. the training time of another agent's slowest seed
+        for an equal-wall-time comparison
     :param level: confidence level of the intervals (:func:`ccmbrl.stats.iqm_ci`)
     :return: ``{algo: {"seeds", "seed_means", "iqm_episodes", "iqm_seed_means" (point, low,
         high), "worst_seed", "train_seconds" (per seed), "median_train_seconds", "timesteps"}}``
