@@ -383,7 +383,7 @@ def compare(
                 "timesteps": int(agent.num_timesteps),
                 "mean_return": float(np.mean(returns)),
                 "std_return": float(np.std(returns)),
-                "returns": [float(r) for r in returns],
+                "returns": returns,
                 "n_eval_episodes": int(n_eval_episodes),
                 "train_seconds": float(train_seconds),
                 "eval_seconds": float(eval_seconds),

@@ -132,7 +132,7 @@ def test_compare_eval_curve_same_starts_and_training_seconds(tmp_path) -> None:
         compare("Pendulum-v1", 10, algos=("PPO",), eval_freq=0, tensorboard_log=None)
 
 
-def test_evaluations_leave_training_and_the_final_policy_as_they_were(tmp_path) -> None:
+def test_evaluations_leave_training_and_the_final_policy_as_they_were() -> None:
     """A run with ``eval_freq`` trains what the same seed's run without one trains, and its final
     row evaluates the final policy (SB3's SAC takes its last gradient step after the last step's
     callback; an MPC agent's planner would restart at the evaluation's episode starts)."""
