@@ -223,3 +223,60 @@ def test_episode_returns_runs_gymnasiums_own_starts_and_refuses_no_episodes():
     assert episode_returns(push, env, 1, seed=7, max_steps=2)["lengths"] == [2]
     with pytest.raises(ValueError, match="n_episodes=0"):
         episode_returns(push, env, 0, seed=0)
+
+
+class _LinearModel(torch.nn.Module):
+    """z' = 0.9 z + a, reward −z'²: the exact model of the data built below (plus ``bias``)."""
+
+    latent_dim, action_dim, obs_shape, has_reward, is_recurrent = 1, 1, (1,), True, False
+
+    def __init__(self, bias=0.0):
+        super().__init__()
+        self.bias = bias
+
+    def encode(self, obs):
+        return torch.distributions.Normal(obs.float(), 1.0)
+
+    def transition(self, z, a):
+        return 0.9 * z + a + self.bias
+
+    def reward(self, z, a, z_next):
+        return -(z_next[..., 0] ** 2)
+
+
+def _linear_episodes(lengths, seed=0):
+    from ccmbrl.data import TransitionDataset
+
+    rng = np.random.default_rng(seed)
+    obs, nxt, act = [], [], []
+    for n in lengths:  # each episode starts anew, so its first obs is not the last one's next
+        z = rng.normal(size=1)
+        for _ in range(n):
+            a = rng.uniform(-1, 1, size=1)
+            obs.append(z), act.append(a)
+            z = 0.9 * z + a
+            nxt.append(z)
+    obs, nxt = torch.tensor(np.array(obs), dtype=torch.float32), torch.tensor(np.array(nxt))
+    box = gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
+    return TransitionDataset.from_tensors(
+        obs=obs,
+        next_obs=nxt.float(),
+        action=torch.tensor(np.array(act), dtype=torch.float32),
+        reward=-(nxt.float()[:, 0] ** 2),
+        observation_space=box,
+        action_space=gym.spaces.Box(-1, 1, (1,), np.float32),
+    )
+
+
+def test_open_loop_errors_replay_whole_segments_and_are_zero_for_the_exact_model():
+    data = _linear_episodes([10, 6])
+    exact = ev.open_loop_errors(_LinearModel(), data, horizon=4)
+    assert exact["segments"] == (10 - 4 + 1) + (6 - 4 + 1)  # no segment crosses an episode start
+    assert exact["latent"] == pytest.approx(0, abs=1e-8)
+    assert exact["return_mae"] == pytest.approx(0, abs=1e-4)
+    off = ev.open_loop_errors(_LinearModel(bias=0.1), data, horizon=4)
+    assert off["latent"] > 0.01 and off["return_mae"] > 0.01
+    assert ev.open_loop_errors(_LinearModel(), data, horizon=11)["segments"] == 0
+    assert ev.open_loop_errors(_LinearModel(), data, horizon=1)["segments"] == 16
+    with pytest.raises(ValueError, match="horizon=0"):
+        ev.open_loop_errors(_LinearModel(), data, horizon=0)

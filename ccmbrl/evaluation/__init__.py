@@ -9,7 +9,8 @@ Split by job:
   it: latent MPC, the oracle, an SB3 policy, zero and random baselines;
 - :mod:`~ccmbrl.evaluation.diagnostics` — controllability, linear probe, k-step prediction errors;
 - :mod:`~ccmbrl.evaluation.probes` — held-out latent probes (R² per state component) and k-step
-  open-loop latent / reward errors, also as a ``fit`` callback for TensorBoard;
+  open-loop latent / reward errors on the env, also as a ``fit`` callback for TensorBoard, and
+  on a dataset's own trajectories (:func:`open_loop_errors`);
 - :mod:`~ccmbrl.evaluation.figures` — the prediction strip, ``save_figure``.
 
 Every name is importable from ``ccmbrl.evaluation`` itself.
@@ -52,7 +53,13 @@ from ccmbrl.evaluation.diagnostics import (
     true_trajectory,
 )
 from ccmbrl.evaluation.figures import prediction_strip, save_figure
-from ccmbrl.evaluation.probes import ProbeCallback, kstep_errors, probe_features, probe_r2
+from ccmbrl.evaluation.probes import (
+    ProbeCallback,
+    kstep_errors,
+    open_loop_errors,
+    probe_features,
+    probe_r2,
+)
 from ccmbrl.evaluation.protocols import (
     PROTOCOLS,
     Protocol,
@@ -93,6 +100,7 @@ __all__ = [
     "goal_latent",
     "model_controllability",
     "mpc_controller",
+    "open_loop_errors",
     "open_loop_latents",
     "oracle_controller",
     "oracle_cost",

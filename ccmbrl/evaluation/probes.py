@@ -10,6 +10,7 @@ to the true state's features on one half of a dataset and reports the held-out R
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -19,7 +20,7 @@ from ccmbrl.envs import base_env_id
 from ccmbrl.evaluation.protocols import state_feature_names, state_features
 from ccmbrl.models.base import WorldModel
 
-__all__ = ["ProbeCallback", "kstep_errors", "probe_r2"]
+__all__ = ["ProbeCallback", "kstep_errors", "open_loop_errors", "probe_r2"]
 
 
 def _latents(model: WorldModel, obs: torch.Tensor, batch: int = 1024) -> np.ndarray:
@@ -220,4 +221,56 @@ def kstep_errors(
     if r_err:
         r = np.mean(np.stack(r_err), 0)
         out.update({f"kstep/reward_{k + 1}": float(r[k]) for k in range(k_max)})
+    return out
+
+
+def open_loop_errors(
+    model: WorldModel, dataset: Any, *, horizon: int = 40, max_segments: int = 512
+) -> dict[str, float]:
+    """Open-loop errors ``horizon`` steps ahead on a dataset's own trajectories (a replay
+    buffer, a collected dataset): no env needed, unlike :func:`kstep_errors`.
+
+    A segment is ``horizon`` consecutive transitions, each one's ``next_obs`` the following
+    one's ``obs`` (so none crosses an episode start). From the code of its first observation the
+    recorded actions are rolled out through ``transition``; the last prediction is compared with
+    the code of the segment's last ``next_obs`` (mean squared error divided by the codes'
+    variance, as :func:`kstep_errors`: 1 is as bad as predicting their mean), and for a model
+    with a reward head the sum of the predicted rewards with the sum of the recorded ones.
+
+    :param model: the world model (a decoupled one, FrameAE, through ``latent_transitions``)
+    :param dataset: a :class:`~ccmbrl.data.TransitionDataset` with rewards, in time order
+    :param horizon: transitions per segment (e.g. the planner's horizon)
+    :param max_segments: segments used at most, evenly spread over the dataset
+    :return: ``{"latent": …, "return_mae": …, "segments": …}`` (NaN errors when no segment fits;
+        ``return_mae`` NaN for a model without a reward head)
+    """
+    from ccmbrl.planning.model_env import LatentModelEnv
+    from ccmbrl.planning.value import latent_transitions
+
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"horizon={horizon!r} must be a positive integer: transitions per segment")
+    obs, nxt = np.asarray(dataset.obs), np.asarray(dataset.next_obs)
+    linked = (nxt[:-1] == obs[1:]).reshape(len(obs) - 1, -1).all(1)  # t's next is t+1's obs
+    # s starts a segment when the horizon − 1 links s, …, s + horizon − 2 all hold
+    broken = np.concatenate([[0], np.cumsum(~linked)])
+    starts = np.arange(len(obs) - horizon + 1)
+    starts = starts[broken[starts + horizon - 1] == broken[starts]]
+    out = {"latent": math.nan, "return_mae": math.nan, "segments": float(len(starts))}
+    if len(starts) == 0:
+        return out
+    starts = starts[np.linspace(0, len(starts) - 1, min(max_segments, len(starts))).astype(int)]
+    lat = latent_transitions(model, dataset)
+    steps = torch.as_tensor(starts)[:, None] + torch.arange(horizon)  # (S, H)
+    a = lat["action"][steps]
+    with torch.no_grad():
+        env = LatentModelEnv(model, dataset.action_space)
+        zs = env.rollout(lat["obs"][starts], a[:, None])[:, 0]  # (S, H, n): the one rollout
+        scale = lat["obs"].double().var(0).clamp(min=1e-12)
+        err = (zs[:, -1].double() - lat["next_obs"][steps[:, -1]].double()) ** 2 / scale
+        out["latent"] = float(err.mean())
+        if getattr(model, "has_reward", False):
+            before = torch.cat([lat["obs"][starts][:, None], zs[:, :-1]], 1)
+            predicted = model.reward(before, a, zs).sum(1)
+            true = lat["reward"][steps].sum(1)
+            out["return_mae"] = float((predicted.double() - true.double()).abs().mean())
     return out
