@@ -83,6 +83,13 @@ def test_a_state_oracle_given_to_evaluate_control_plans_on_its_own_cost():
         ev.oracle_controller(env, "cartpole", planner, objective="best")
     with pytest.raises(ValueError, match="is for Pendulum-v1"):
         ev.oracle_controller(env, "pendulum-balance")
+    # outside a protocol (Gymnasium's episodes): the same controller on the true reward ...
+    free = ev.oracle_controller(env, None, planner, objective="return")
+    assert bench == ev.evaluate_controller(free, env, "cartpole", **kwargs)
+    assert ev.oracle_controller(env, None, "random", objective="return").planner.horizon == 50
+    # ... but no goal weights for the quadratic cost
+    with pytest.raises(ValueError, match="protocol=None"):
+        ev.oracle_controller(env, None, planner)
     env.close()
 
 

@@ -433,7 +433,7 @@ class StateNoiseController:
 
 def oracle_controller(
     env: gym.Env,
-    protocol: str | Protocol,
+    protocol: str | Protocol | None,
     planner: str | Planner = "cem",
     *,
     objective: str | Any = "quadratic",
@@ -443,7 +443,9 @@ def oracle_controller(
     """MPC on the true dynamics: the one place the oracle's controller is built.
 
     :param env: the pixel env (the oracle copies its physics: dt, masses, limits)
-    :param protocol: the protocol (its horizon, ``q`` and ``r``)
+    :param protocol: the protocol (its horizon, ``q`` and ``r``), or ``None`` outside a
+        protocol (Gymnasium's episodes): then the objective must not be ``"quadratic"``, and a
+        planner name is built with the task's horizon (or ``planner_kwargs["horizon"]``)
     :param planner: a planner, or a planner name (then built with the protocol's horizon as the
         explicit override of :func:`~ccmbrl.planning.resolve_horizon`, ``seed=0`` and
         ``planner_kwargs``, which may override both)
@@ -453,10 +455,15 @@ def oracle_controller(
     :param planner_kwargs: planner arguments, with a planner name only
     :return: the controller
     """
-    protocol = check_protocol(protocol, env)
+    if protocol is None and isinstance(objective, str) and objective == "quadratic":
+        raise ValueError(
+            "oracle_controller(protocol=None) has no goal weights for objective='quadratic': "
+            "pass objective='return' (the env's true reward) or a protocol name"
+        )
+    protocol = None if protocol is None else check_protocol(protocol, env)
     oracle = StateOracle(env=env) if oracle is None else oracle
     if isinstance(planner, str):
-        horizon = resolve_horizon(env, protocol.horizon)
+        horizon = resolve_horizon(env, None if protocol is None else protocol.horizon)
         planner = make_planner(planner, **{"horizon": horizon, "seed": 0, **planner_kwargs})
     elif planner_kwargs:
         raise TypeError(
