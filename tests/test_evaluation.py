@@ -256,13 +256,15 @@ def _linear_episodes(lengths, seed=0):
             obs.append(z), act.append(a)
             z = 0.9 * z + a
             nxt.append(z)
-    obs, nxt = torch.tensor(np.array(obs), dtype=torch.float32), torch.tensor(np.array(nxt))
+    obs, nxt, act = (
+        torch.tensor(np.array(x).reshape(-1, 1), dtype=torch.float32) for x in (obs, nxt, act)
+    )
     box = gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
     return TransitionDataset.from_tensors(
         obs=obs,
-        next_obs=nxt.float(),
-        action=torch.tensor(np.array(act), dtype=torch.float32),
-        reward=-(nxt.float()[:, 0] ** 2),
+        next_obs=nxt,
+        action=act,
+        reward=-(nxt[:, 0] ** 2),
         observation_space=box,
         action_space=gym.spaces.Box(-1, 1, (1,), np.float32),
     )
@@ -280,3 +282,5 @@ def test_open_loop_errors_replay_whole_segments_and_are_zero_for_the_exact_model
     assert ev.open_loop_errors(_LinearModel(), data, horizon=1)["segments"] == 16
     with pytest.raises(ValueError, match="horizon=0"):
         ev.open_loop_errors(_LinearModel(), data, horizon=0)
+    with pytest.raises(ValueError, match="dataset is empty"):
+        ev.open_loop_errors(_LinearModel(), _linear_episodes([]), horizon=1)

@@ -249,11 +249,17 @@ def open_loop_errors(
 
     if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
         raise ValueError(f"horizon={horizon!r} must be a positive integer: transitions per segment")
-    obs, nxt = np.asarray(dataset.obs), np.asarray(dataset.next_obs)
-    linked = (nxt[:-1] == obs[1:]).reshape(len(obs) - 1, -1).all(1)  # t's next is t+1's obs
+    n = len(dataset.obs)
+    if n == 0:
+        raise ValueError("the dataset is empty: open-loop errors need consecutive transitions")
+    linked = np.zeros(n - 1, dtype=bool)  # t's next_obs is t+1's obs (same episode)
+    for i in range(0, n - 1, 4096):  # in chunks: a replay buffer is memory-mapped
+        j = min(i + 4096, n - 1)
+        same = np.asarray(dataset.next_obs[i:j]) == np.asarray(dataset.obs[i + 1 : j + 1])
+        linked[i:j] = same.reshape(j - i, -1).all(1)
     # s starts a segment when the horizon − 1 links s, …, s + horizon − 2 all hold
     broken = np.concatenate([[0], np.cumsum(~linked)])
-    starts = np.arange(len(obs) - horizon + 1)
+    starts = np.arange(n - horizon + 1)
     starts = starts[broken[starts + horizon - 1] == broken[starts]]
     out = {"latent": math.nan, "return_mae": math.nan, "segments": float(len(starts))}
     if len(starts) == 0:
