@@ -25,6 +25,7 @@ import ccmbrl  # noqa: F401  (registers the ccmbrl/ ids)
 from ccmbrl.agents import MPCAgent
 from ccmbrl.evaluation import oracle_controller, run_episode
 
+EVAL_SEED = 123  # the evaluation's starts: the env's resets after reset(seed=EVAL_SEED)
 parser = argparse.ArgumentParser(description=__doc__)
 parser.add_argument("env_id", help="a Gymnasium id, e.g. CartPole-v1 or ccmbrl/PixelPendulum-v1")
 parser.add_argument("steps", type=int, help="env steps of agent.learn")
@@ -46,8 +47,8 @@ t = time.perf_counter()
 agent = MPCAgent("auto", env_id, seed=seed, **{"verbose": 0, **kw})  # kw may set verbose
 print("horizon", agent.horizon, "planner", agent.planner, agent.policy.planner)
 if args.oracle:
-    starts_env = gym.make(env_id)  # the evaluation's starts: its resets after reset(seed=123)
-    starts_env.reset(seed=123)
+    starts_env = gym.make(env_id)
+    starts_env.reset(seed=EVAL_SEED)
     starts = [starts_env.reset()[1]["state"] for _ in range(args.episodes)]
     env = gym.make(env_id)
     # the agent's own planner (its horizon, budget and seed), on the true dynamics and reward
@@ -66,7 +67,7 @@ if args.save:
     agent.save(args.save)
     agent.save_replay_buffer(args.save.removesuffix(".zip") + "_buffer")
 ev_env = Monitor(gym.make(env_id))  # evaluate_policy reads the episodes from the Monitor
-ev_env.reset(seed=123)
+ev_env.reset(seed=EVAL_SEED)
 t = time.perf_counter()
 returns, _ = evaluate_policy(
     agent, ev_env, n_eval_episodes=args.episodes, deterministic=True, return_episode_rewards=True

@@ -123,9 +123,9 @@ for label, name, fit_seed in runs:
     if name in ("dyn", "ens", "warm"):
         refit_dynamics(agent, 5 if name == "ens" else 1, name != "warm", fit_seed)
     fit_s = time.perf_counter() - t
-    errors = {}
+    errors, data = {}, agent.buffer_dataset() if horizons else None
     for h in horizons:
-        e = open_loop_errors(agent.policy.world_model, agent.buffer_dataset(), horizon=h)
+        e = open_loop_errors(agent.policy.world_model, data, horizon=h)
         errors.update({f"latent@{h}": e["latent"], f"return_mae@{h}": e["return_mae"]})
     returns = evaluate(agent)
     out[label] = {"returns": returns, **errors}
